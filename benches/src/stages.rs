@@ -1,0 +1,354 @@
+//! Stage benchmarks on realistic inputs: synthetic L515 frames of the default scenes.
+
+use crate::time_n;
+use dynamo_capture::synthetic_frame;
+use dynamo_cluster::dbscan::GridDbscan;
+use dynamo_cluster::{candidates_from_picks, Selector};
+use dynamo_crop::normals::NormalMap;
+use dynamo_crop::{crop, CropScratch, ImageView};
+use dynamo_infer::seal::{seal_map, SealParams};
+use dynamo_pipeline::frames::*;
+use dynamo_pipeline::latency::LatencySummary;
+use dynamo_reach::kinematics::UrKinematics;
+use dynamo_reach::planner::{ArmState, ReachPlanner};
+use dynamo_rt_config::Config;
+use serde::Serialize;
+use std::hint::black_box;
+
+/// A named measurement.
+#[derive(Debug, Serialize)]
+pub struct Timing {
+    /// What was timed.
+    pub name: String,
+    /// Percentiles.
+    pub latency: LatencySummary,
+}
+
+/// Results plus ratios.
+#[derive(Debug, Serialize)]
+pub struct StageBench {
+    /// Every timing.
+    pub timings: Vec<Timing>,
+    /// Named ratios of p50s measured in this run.
+    pub ratios: Vec<(String, f64)>,
+}
+
+impl StageBench {
+    /// A table for a terminal.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<44} {:>7} {:>10} {:>10} {:>10}\n",
+            "timing", "count", "p50_us", "p99_us", "max_us"
+        );
+        for t in &self.timings {
+            s.push_str(&format!(
+                "{:<44} {:>7} {:>10.2} {:>10.2} {:>10.1}\n",
+                t.name, t.latency.count, t.latency.p50_us, t.latency.p99_us, t.latency.max_us
+            ));
+        }
+        for (k, v) in &self.ratios {
+            s.push_str(&format!("{k}: {v:.2}\n"));
+        }
+        s
+    }
+
+    fn p50(&self, name: &str) -> f64 {
+        self.timings
+            .iter()
+            .find(|t| t.name == name)
+            .map_or(f64::NAN, |t| t.latency.p50_us)
+    }
+}
+
+/// Synthetic frames as camera-edge payloads on the heap.
+pub fn synthetic_frames(cfg: &Config, count: usize) -> Vec<Box<CameraFrame>> {
+    (0..count as u64)
+        .map(|k| {
+            let sf = synthetic_frame(cfg, cfg.camera.seed + k);
+            let mut f = boxed_zeroed::<CameraFrame>();
+            sf.frame.write_into(k, 0, &mut f);
+            f
+        })
+        .collect()
+}
+
+/// Crop p50/p99 against a plain copy of its input and output bytes.
+pub fn crop_bench(cfg: &Config, iterations: usize) -> StageBench {
+    let frames = synthetic_frames(cfg, 4);
+    let mut out = boxed_zeroed::<CropTensor>();
+    let mut scratch = CropScratch::new();
+    let mut k = 0;
+    let crop_t = time_n(iterations, 5, || {
+        let f = &frames[k % frames.len()];
+        k += 1;
+        black_box(crop(&ImageView::of_frame(f), &cfg.crop, &mut scratch, &mut out).ok());
+    });
+    // The floor: read the input pixels once and write the output once (memcpy both).
+    let n = frames[0].pixel_count();
+    let mut depth_dst = vec![0u16; n];
+    let mut mask_dst = vec![0u8; n];
+    let out_src = boxed_zeroed::<CropTensor>();
+    let mut out_dst = boxed_zeroed::<CropTensor>();
+    let mut k = 0;
+    let copy_t = time_n(iterations, 5, || {
+        let f = &frames[k % frames.len()];
+        k += 1;
+        depth_dst.copy_from_slice(f.depth_pixels());
+        mask_dst.copy_from_slice(f.mask_pixels());
+        out_dst.data.copy_from_slice(&out_src.data);
+        out_dst.valid.copy_from_slice(&out_src.valid);
+        black_box((&depth_dst, &mask_dst, &out_dst.data[0]));
+    });
+    let mut b = StageBench {
+        timings: vec![
+            Timing {
+                name: format!(
+                    "crop {:?} {}x{} -> 4x256x256",
+                    cfg.crop.mode, frames[0].width, frames[0].height
+                ),
+                latency: crop_t.summary(),
+            },
+            Timing {
+                name: "memcpy of crop input + output bytes".into(),
+                latency: copy_t.summary(),
+            },
+        ],
+        ratios: vec![],
+    };
+    let r = b.timings[0].latency.p50_us / b.timings[1].latency.p50_us;
+    b.ratios.push(("crop p50 / memcpy floor p50".into(), r));
+    b
+}
+
+/// Textbook O(n^2) DBSCAN (the reference the grid version is tested against), labels only.
+fn brute_force_dbscan(points: &[(i32, i32)], eps: f32, min_samples: usize) -> usize {
+    let eps2 = eps * eps;
+    let n = points.len();
+    let near = |i: usize, j: usize| {
+        let (dr, dc) = (points[i].0 - points[j].0, points[i].1 - points[j].1);
+        ((dr * dr + dc * dc) as f32) <= eps2
+    };
+    let core: Vec<bool> = (0..n)
+        .map(|i| (0..n).filter(|&j| near(i, j)).count() >= min_samples)
+        .collect();
+    let mut labels = vec![-1i32; n];
+    let mut clusters = 0;
+    let mut stack = Vec::new();
+    for i in 0..n {
+        if labels[i] != -1 || !core[i] {
+            continue;
+        }
+        stack.push(i);
+        while let Some(p) = stack.pop() {
+            if labels[p] == -1 {
+                labels[p] = clusters;
+                if core[p] {
+                    stack.extend((0..n).filter(|&q| labels[q] == -1 && near(p, q)));
+                }
+            }
+        }
+        clusters += 1;
+    }
+    clusters as usize
+}
+
+/// Cluster stage and seal map on realistic maps, against brute-force DBSCAN.
+pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
+    let frames = synthetic_frames(cfg, 4);
+    let mut scratch = CropScratch::new();
+    let seal = SealParams::from_config(&cfg.infer);
+    let mut normals = NormalMap::new();
+    let mut tensors = Vec::new();
+    let mut maps = Vec::new();
+    for f in &frames {
+        let mut t = boxed_zeroed::<CropTensor>();
+        if crop(&ImageView::of_frame(f), &cfg.crop, &mut scratch, &mut t).is_ok() {
+            let mut m = vec![0.0f32; GRID_CELLS];
+            normals.compute(&t, cfg.infer.normal_radius_m as f32);
+            seal_map(&t, &normals, &seal, &mut m);
+            tensors.push(t);
+            maps.push(m);
+        }
+    }
+    let mut k = 0;
+    let seal_t = time_n(iterations, 2, || {
+        let t = &tensors[k % tensors.len()];
+        k += 1;
+        normals.compute(t, cfg.infer.normal_radius_m as f32);
+        black_box(&normals.has_normal);
+    });
+    let mut map_out = vec![0.0f32; GRID_CELLS];
+    let mut k = 0;
+    let seal_map_t = time_n(iterations, 2, || {
+        let t = &tensors[k % tensors.len()];
+        k += 1;
+        normals.compute(t, cfg.infer.normal_radius_m as f32);
+        seal_map(t, &normals, &seal, &mut map_out);
+        black_box(&map_out);
+    });
+    let mut selector = Selector::new(&cfg.cluster);
+    let mut cands = [GraspCandidate::default(); MAX_CANDIDATES];
+    let mut k = 0;
+    let cluster_t = time_n(iterations, 5, || {
+        let i = k % tensors.len();
+        k += 1;
+        let picks = selector.rank(&maps[i], tensors[i].channel(3)).to_vec();
+        black_box(candidates_from_picks(
+            &tensors[i],
+            &picks,
+            &cfg.cluster,
+            &seal,
+            cfg.infer.normal_radius_m as f32,
+            &mut cands,
+        ));
+    });
+    let mut grid = GridDbscan::new(cfg.cluster.eps_px, cfg.cluster.min_samples);
+    let selections: Vec<Vec<bool>> = maps
+        .iter()
+        .zip(&tensors)
+        .map(|(m, t)| {
+            (0..GRID_CELLS)
+                .map(|i| m[i] * t.channel(3)[i] >= cfg.cluster.threshold)
+                .collect()
+        })
+        .collect();
+    let points: Vec<Vec<(i32, i32)>> = selections
+        .iter()
+        .map(|s| {
+            (0..GRID_CELLS)
+                .filter(|&i| s[i])
+                .map(|i| ((i / GRID) as i32, (i % GRID) as i32))
+                .collect()
+        })
+        .collect();
+    let mut k = 0;
+    let grid_t = time_n(iterations, 5, || {
+        let i = k % selections.len();
+        k += 1;
+        black_box(grid.run(&selections[i]));
+    });
+    let bf_iters = (iterations / 20).max(3);
+    let mut k = 0;
+    let bf_t = time_n(bf_iters, 1, || {
+        let i = k % points.len();
+        k += 1;
+        black_box(brute_force_dbscan(
+            &points[i],
+            cfg.cluster.eps_px,
+            cfg.cluster.min_samples,
+        ));
+    });
+    let mean_points = points.iter().map(|p| p.len()).sum::<usize>() / points.len().max(1);
+    let mut b = StageBench {
+        timings: vec![
+            Timing {
+                name: "normal map (summed-area tables)".into(),
+                latency: seal_t.summary(),
+            },
+            Timing {
+                name: "seal map (normals + S_deform, all cells)".into(),
+                latency: seal_map_t.summary(),
+            },
+            Timing {
+                name: "cluster stage (mask, DBSCAN, candidates)".into(),
+                latency: cluster_t.summary(),
+            },
+            Timing {
+                name: format!("grid DBSCAN ({mean_points} points avg)"),
+                latency: grid_t.summary(),
+            },
+            Timing {
+                name: "brute-force O(n^2) DBSCAN, same points".into(),
+                latency: bf_t.summary(),
+            },
+        ],
+        ratios: vec![],
+    };
+    let r = b.p50("brute-force O(n^2) DBSCAN, same points")
+        / b.p50(&format!("grid DBSCAN ({mean_points} points avg)"));
+    b.ratios
+        .push(("brute-force DBSCAN p50 / grid DBSCAN p50".into(), r));
+    b
+}
+
+/// IK per call and the whole reach stage per frame (including ruckig).
+pub fn reach_bench(cfg: &Config, iterations: usize) -> StageBench {
+    let kin = UrKinematics::new(cfg.robot.dh_params());
+    let poses: Vec<_> = (0..64)
+        .map(|i| {
+            let q = [
+                0.1 * i as f64 - 3.0,
+                -1.2 + 0.01 * i as f64,
+                1.3,
+                -0.5,
+                0.9 + 0.01 * i as f64,
+                0.2,
+            ];
+            kin.fk(&q)
+        })
+        .collect();
+    let mut k = 0;
+    let ik_t = time_n(iterations * 10, 50, || {
+        let p = &poses[k % poses.len()];
+        k += 1;
+        black_box(kin.ik(p, 0.0).ok());
+    });
+    // Candidates from the real pipeline code on synthetic scenes.
+    let frames = synthetic_frames(cfg, 4);
+    let mut scratch = CropScratch::new();
+    let seal = SealParams::from_config(&cfg.infer);
+    let mut normals = NormalMap::new();
+    let mut selector = Selector::new(&cfg.cluster);
+    let mut sets = Vec::new();
+    for f in &frames {
+        let mut t = boxed_zeroed::<CropTensor>();
+        if crop(&ImageView::of_frame(f), &cfg.crop, &mut scratch, &mut t).is_err() {
+            continue;
+        }
+        let mut m = vec![0.0f32; GRID_CELLS];
+        normals.compute(&t, cfg.infer.normal_radius_m as f32);
+        seal_map(&t, &normals, &seal, &mut m);
+        let picks = selector.rank(&m, t.channel(3)).to_vec();
+        let mut c = [GraspCandidate::default(); MAX_CANDIDATES];
+        let n = candidates_from_picks(
+            &t,
+            &picks,
+            &cfg.cluster,
+            &seal,
+            cfg.infer.normal_radius_m as f32,
+            &mut c,
+        );
+        sets.push((c, n, f.joint_positions_rad));
+    }
+    let mut planner = ReachPlanner::new(cfg);
+    let state = ArmState::at_rest(cfg.robot.home_pose_rad);
+    let mut decision = GraspDecision::default();
+    let mut k = 0;
+    let reach_t = time_n(iterations, 5, || {
+        let (c, n, q) = &sets[k % sets.len()];
+        k += 1;
+        planner.plan(&c[..*n], q, &state, &mut decision);
+        black_box(&decision);
+    });
+    let target = cfg.robot.home_pose_rad.map(|q| q + 0.3);
+    let ruckig_t = time_n(iterations, 5, || {
+        black_box(planner.trajectory_to(&state, &target).ok());
+    });
+    StageBench {
+        timings: vec![
+            Timing {
+                name: "IK, all solutions".into(),
+                latency: ik_t.summary(),
+            },
+            Timing {
+                name: "reach stage per frame (all checks + ruckig)".into(),
+                latency: reach_t.summary(),
+            },
+            Timing {
+                name: "ruckig calculate + 65 limit samples".into(),
+                latency: ruckig_t.summary(),
+            },
+        ],
+        ratios: vec![],
+    }
+}

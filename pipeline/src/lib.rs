@@ -1,0 +1,41 @@
+//! dynamo-rt pipeline backbone: the frame contract, the iceoryx2 transport and the stage
+//! runtime.
+//!
+//! - [`frames`]: one fixed-capacity `#[repr(C)]` type per edge, plus the [`frames::FrameHeader`]
+//!   user header every edge carries;
+//! - [`transport`]: services under a prefix, publishers that loan in place, subscribers that
+//!   count every drop;
+//! - [`runtime`]: the [`runtime::Stage`] / [`runtime::Source`] traits and the pinned-thread loop;
+//! - [`latency`]: HDR histograms and per-stage reports;
+//! - [`rt`]: clock, pinning, SCHED_FIFO, mlockall.
+
+pub mod frames;
+pub mod latency;
+pub mod rt;
+pub mod runtime;
+pub mod transport;
+
+pub use dynamo_rt_config::STAGE_NAMES;
+
+/// Errors of the backbone. Frame-level problems are not errors: they are
+/// [`frames::RejectReason`]s that travel with the frame.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// An iceoryx2 operation failed.
+    #[error("transport: {what}: {detail}")]
+    Transport {
+        /// What was attempted.
+        what: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Real-time privileges missing while `require_rt = true`.
+    #[error("real-time set-up: {0}")]
+    Realtime(String),
+    /// A stage failed to start (bad model, unreadable recording, ...).
+    #[error("stage start-up: {0}")]
+    Startup(String),
+    /// A frame source failed while running.
+    #[error("source: {0}")]
+    Source(String),
+}

@@ -1,0 +1,105 @@
+//! Real-time thread set-up: monotonic clock, core pinning, SCHED_FIFO, mlockall.
+//!
+//! Each call reports failure as a message; the caller decides (via `require_rt`) whether that
+//! is a warning or a start-up error. On this project's shared CI VM none of the privileges are
+//! granted, so the warnings are the normal case there.
+
+/// CLOCK_MONOTONIC in nanoseconds: the time base of every timestamp in the frame contract.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own; CLOCK_MONOTONIC always exists.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleep until an absolute CLOCK_MONOTONIC time (no drift accumulates over periods).
+pub fn sleep_until_ns(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: plain syscall on a timespec we own; EINTR just returns early, which callers
+    // tolerate (they re-check their stop flag and the clock).
+    unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            core::ptr::null_mut(),
+        )
+    };
+}
+
+/// Busy-wait for `us` microseconds (fault injection: an artificially slow stage).
+pub fn spin_for_us(us: u64) {
+    if us == 0 {
+        return;
+    }
+    let end = now_ns() + us * 1000;
+    while now_ns() < end {
+        core::hint::spin_loop();
+    }
+}
+
+/// Pin the calling thread to one CPU core.
+pub fn pin_current_thread(core: usize) -> Result<(), String> {
+    // SAFETY: cpu_set_t is plain data; CPU_SET stays within its fixed size for core < 1024.
+    unsafe {
+        if core >= libc::CPU_SETSIZE as usize {
+            return Err(format!("core {core} beyond CPU_SETSIZE"));
+        }
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        libc::CPU_SET(core, &mut set);
+        if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!(
+                "pinning to core {core} failed: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Give the calling thread SCHED_FIFO at `priority` (1..=99). Needs CAP_SYS_NICE or an
+/// RLIMIT_RTPRIO at least `priority`.
+pub fn set_fifo_priority(priority: u8) -> Result<(), String> {
+    let param = libc::sched_param {
+        sched_priority: priority as libc::c_int,
+    };
+    // SAFETY: sets the policy of the calling thread; param is a valid sched_param.
+    let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if rc != 0 {
+        return Err(format!(
+            "SCHED_FIFO priority {priority} not permitted: {} (needs CAP_SYS_NICE or LimitRTPRIO)",
+            std::io::Error::from_raw_os_error(rc)
+        ));
+    }
+    Ok(())
+}
+
+/// Lock all current and future pages into RAM, so no page fault hits the hot path.
+pub fn lock_all_memory() -> Result<(), String> {
+    // SAFETY: process-wide flag syscall.
+    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+    if rc != 0 {
+        return Err(format!(
+            "mlockall failed: {} (needs CAP_IPC_LOCK or LimitMEMLOCK=infinity)",
+            std::io::Error::last_os_error()
+        ));
+    }
+    Ok(())
+}
+
+/// CPU time of the calling thread, nanoseconds.
+pub fn thread_cpu_time_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: as in now_ns.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}

@@ -1,0 +1,347 @@
+//! Stage runtime: the [`Stage`] and [`Source`] traits and the loop that runs one stage on one
+//! thread.
+//!
+//! Lifecycle of a stage thread ([`run_stage`], [`run_source`]):
+//! 1. apply placement: pin to the configured core, SCHED_FIFO priority (warn or fail);
+//! 2. create the node and ports *on this thread* (iceoryx2 ports are !Send);
+//! 3. construct the stage (`make`), which preallocates everything it needs and may open extra
+//!    ports (side inputs) on the node it is given;
+//! 4. signal readiness, then loop: wait (WaitSet wake-up or busy poll), take the newest input,
+//!    loan the output in shared memory, process in place, publish, record latency;
+//! 5. on the stop flag, return the [`StageReport`].
+//!
+//! Every wait is bounded ([`STOP_POLL`]), so a stop request is seen within 50 ms.
+
+use crate::frames::*;
+use crate::latency::{LatencyHistogram, StageReport};
+use crate::rt::{now_ns, pin_current_thread, set_fifo_priority, sleep_until_ns, spin_for_us};
+use crate::transport::{EdgePayload, Ipc, Transport};
+use crate::PipelineError;
+use dynamo_rt_config::{PollMode, StageConfig};
+use iceoryx2::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::Sender;
+use std::time::Duration;
+
+/// Longest a stage thread waits before it re-checks the stop flag.
+pub const STOP_POLL: Duration = Duration::from_millis(50);
+
+/// A processing stage: one input sample in, one output sample written in place.
+pub trait Stage {
+    /// Input edge payload.
+    type Input: EdgePayload;
+    /// Output edge payload.
+    type Output: EdgePayload;
+
+    /// Process one valid frame into the loaned output. Return a reason to reject the frame;
+    /// the runner then calls [`Stage::reject`] on the same output instead.
+    fn process(
+        &mut self,
+        header: &FrameHeader,
+        input: &Self::Input,
+        out: &mut Self::Output,
+    ) -> Result<(), RejectReason>;
+
+    /// Write the output for a frame rejected here or upstream (the header carries the reason).
+    /// The default writes nothing: consumers check `reject_reason` before the payload.
+    fn reject(&mut self, header: &FrameHeader, reason: RejectReason, out: &mut Self::Output) {
+        let _ = (header, reason, out);
+    }
+
+    /// Called on every wake-up, frame or not, to service side ports (e.g. robot state).
+    fn poll_side_inputs(&mut self) {}
+}
+
+/// A frame source (the capture stage): fills camera frames at the camera rate.
+pub trait Source {
+    /// Fill `out` for frame `sequence`, exposed at `capture_time_ns`. `Ok(false)` = the stream
+    /// ended (a recording without loop).
+    fn produce(
+        &mut self,
+        sequence: u64,
+        capture_time_ns: u64,
+        out: &mut CameraFrame,
+    ) -> Result<bool, PipelineError>;
+}
+
+/// What the runner needs to know about its stage.
+#[derive(Debug, Clone)]
+pub struct StageSettings {
+    /// Which stage slot.
+    pub id: StageId,
+    /// Placement, priority, budget, poll mode, fault injection.
+    pub cfg: StageConfig,
+    /// Fail instead of warn when RT privileges are missing.
+    pub require_rt: bool,
+    /// End-to-end budget (recorded by the last stage), us.
+    pub end_to_end_budget_us: u64,
+}
+
+/// Given to a stage's constructor: the node of its thread, to open side ports.
+pub struct StageEnv<'a> {
+    /// This thread's node.
+    pub node: &'a Node<Ipc>,
+    /// Service naming.
+    pub transport: &'a Transport,
+}
+
+/// Apply core pinning and SCHED_FIFO to the calling thread. Returns the warnings for what was
+/// not granted, or an error when `require_rt` is set.
+pub fn apply_placement(
+    name: &str,
+    cfg: &StageConfig,
+    require_rt: bool,
+) -> Result<Vec<String>, PipelineError> {
+    let mut warnings = Vec::new();
+    let mut fail = |msg: String| -> Result<(), PipelineError> {
+        if require_rt {
+            Err(PipelineError::Realtime(format!("stage {name}: {msg}")))
+        } else {
+            warnings.push(format!("stage {name}: {msg}"));
+            Ok(())
+        }
+    };
+    if let Some(core) = cfg.core {
+        if let Err(e) = pin_current_thread(core) {
+            fail(e)?;
+        }
+    }
+    if cfg.priority > 0 {
+        if let Err(e) = set_fifo_priority(cfg.priority) {
+            fail(e)?;
+        }
+    }
+    Ok(warnings)
+}
+
+/// Extended report of the last stage: end-to-end latency and decision outcomes.
+#[derive(Debug, Clone)]
+pub struct EndToEnd {
+    /// Capture time to decision published.
+    pub latency: LatencyHistogram,
+    /// Frames over the end-to-end budget.
+    pub misses: u64,
+    /// Budget, us.
+    pub budget_us: u64,
+}
+
+/// What a stage thread returns.
+#[derive(Debug, Clone)]
+pub struct StageOutcome {
+    /// Per-stage statistics.
+    pub report: StageReport,
+    /// End-to-end statistics (the last stage only).
+    pub end_to_end: Option<EndToEnd>,
+}
+
+fn wait_set() -> Result<WaitSet<Ipc>, PipelineError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| PipelineError::Transport {
+            what: "creating a WaitSet".into(),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// Run one processing stage on the calling thread until `stop` is set.
+///
+/// `ready` receives one message once the ports exist (so a launcher can start upstream
+/// stages only when nothing they publish can be lost for want of a subscriber).
+pub fn run_stage<S, F>(
+    transport: &Transport,
+    settings: &StageSettings,
+    stop: &AtomicBool,
+    ready: Option<Sender<StageId>>,
+    make: F,
+) -> Result<StageOutcome, PipelineError>
+where
+    S: Stage,
+    F: FnOnce(&StageEnv) -> Result<S, PipelineError>,
+{
+    let name = settings.id.name();
+    let warnings = apply_placement(name, &settings.cfg, settings.require_rt)?;
+    let node = transport.node(&format!("dynamo_{name}_{}", std::process::id()))?;
+    let env = StageEnv {
+        node: &node,
+        transport,
+    };
+    let mut stage = make(&env)?;
+    let input = transport.subscriber::<S::Input>(&node)?;
+    let mut output = transport.publisher::<S::Output>(&node)?;
+    let mut report = StageReport::new(name, settings.cfg.budget_us);
+    report.warnings = warnings;
+    let is_last = settings.id == StageId::Reach;
+    let mut e2e = EndToEnd {
+        latency: LatencyHistogram::new(),
+        misses: 0,
+        budget_us: settings.end_to_end_budget_us,
+    };
+    let waitset = wait_set()?;
+    let _guard =
+        waitset
+            .attach_notification(input.listener())
+            .map_err(|e| PipelineError::Transport {
+                what: format!("attaching the {name} input listener to the WaitSet"),
+                detail: format!("{e:?}"),
+            })?;
+    let cpu_start = crate::rt::thread_cpu_time_ns();
+    if let Some(tx) = ready {
+        let _ = tx.send(settings.id);
+    }
+
+    while !stop.load(Ordering::Relaxed) {
+        match settings.cfg.poll {
+            PollMode::Wait => {
+                let _ = waitset.wait_and_process_once_with_timeout(
+                    |_| {
+                        input.drain_events();
+                        CallbackProgression::Continue
+                    },
+                    STOP_POLL,
+                );
+            }
+            PollMode::Busy => core::hint::spin_loop(),
+        }
+        stage.poll_side_inputs();
+        let Some(sample) = input.latest()? else {
+            continue;
+        };
+        let enter = now_ns();
+        let in_header = *sample.user_header();
+        let mut header = in_header;
+        header.stage_enter_ns[settings.id as usize] = enter;
+        let mut out = match output.loan() {
+            Ok(s) => s,
+            Err(_) => {
+                report.loan_failures += 1;
+                input.add_drops(1);
+                continue;
+            }
+        };
+        let upstream_reason = RejectReason::from_code(in_header.reject_reason);
+        let result = match upstream_reason {
+            Some(r) => Err(r),
+            None => sample
+                .payload()
+                .validate()
+                .and_then(|()| stage.process(&header, sample.payload(), out.payload_mut())),
+        };
+        if let Err(reason) = result {
+            if upstream_reason.is_none() {
+                report.rejected += 1;
+            }
+            header.reject_reason = reason.code();
+            stage.reject(&header, reason, out.payload_mut());
+        }
+        drop(sample);
+        spin_for_us(settings.cfg.inject_delay_us);
+        let leave = now_ns();
+        header.stage_leave_ns[settings.id as usize] = leave;
+        header.frames_lost_upstream = in_header.frames_lost_upstream + input.drops();
+        let published = output.send(out, header)?;
+        report.published += 1;
+        report.record(
+            leave - enter,
+            enter.saturating_sub(in_header.publish_time_ns),
+        );
+        if is_last {
+            let e2e_ns = published.saturating_sub(header.capture_time_ns);
+            e2e.latency.record_ns(e2e_ns);
+            if e2e_ns > e2e.budget_us * 1000 {
+                e2e.misses += 1;
+            }
+        }
+    }
+    report.drops = input.drops();
+    report.cpu_time_ns = crate::rt::thread_cpu_time_ns() - cpu_start;
+    Ok(StageOutcome {
+        report,
+        end_to_end: is_last.then_some(e2e),
+    })
+}
+
+/// Run the frame source on the calling thread: one frame per camera period (absolute
+/// deadlines, no drift) until `stop`, `max_frames` (0 = unlimited) or the end of the stream.
+#[allow(clippy::too_many_arguments)]
+pub fn run_source<S, F>(
+    transport: &Transport,
+    settings: &StageSettings,
+    rate_hz: f64,
+    max_frames: u64,
+    stop: &AtomicBool,
+    ready: Option<Sender<StageId>>,
+    make: F,
+) -> Result<StageOutcome, PipelineError>
+where
+    S: Source,
+    F: FnOnce(&StageEnv) -> Result<S, PipelineError>,
+{
+    let name = settings.id.name();
+    let warnings = apply_placement(name, &settings.cfg, settings.require_rt)?;
+    let node = transport.node(&format!("dynamo_{name}_{}", std::process::id()))?;
+    let env = StageEnv {
+        node: &node,
+        transport,
+    };
+    let mut source = make(&env)?;
+    let mut output = transport.publisher::<CameraFrame>(&node)?;
+    let mut report = StageReport::new(name, settings.cfg.budget_us);
+    report.warnings = warnings;
+    let period_ns = (1e9 / rate_hz) as u64;
+    let cpu_start = crate::rt::thread_cpu_time_ns();
+    if let Some(tx) = ready {
+        let _ = tx.send(settings.id);
+    }
+    let mut next_tick = now_ns() + period_ns;
+    let mut sequence = 0u64;
+    while !stop.load(Ordering::Relaxed) && (max_frames == 0 || sequence < max_frames) {
+        // Sleep in bounded slices so a stop request is seen promptly even at low rates.
+        loop {
+            let now = now_ns();
+            if now >= next_tick || stop.load(Ordering::Relaxed) {
+                break;
+            }
+            sleep_until_ns(next_tick.min(now + STOP_POLL.as_nanos() as u64));
+        }
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let enter = now_ns();
+        let tick = next_tick;
+        next_tick += period_ns;
+        if enter > next_tick {
+            // We fell more than a period behind (a stall): skip ticks instead of bursting.
+            next_tick = enter + period_ns;
+        }
+        let mut out = match output.loan() {
+            Ok(s) => s,
+            Err(_) => {
+                report.loan_failures += 1;
+                continue;
+            }
+        };
+        let capture_time_ns = enter;
+        if !source.produce(sequence, capture_time_ns, out.payload_mut())? {
+            break;
+        }
+        spin_for_us(settings.cfg.inject_delay_us);
+        let leave = now_ns();
+        let mut header = FrameHeader {
+            sequence,
+            capture_time_ns,
+            ..Default::default()
+        };
+        header.stage_enter_ns[0] = enter;
+        header.stage_leave_ns[0] = leave;
+        output.send(out, header)?;
+        report.published += 1;
+        report.record(leave - enter, enter.saturating_sub(tick));
+        sequence += 1;
+    }
+    report.cpu_time_ns = crate::rt::thread_cpu_time_ns() - cpu_start;
+    Ok(StageOutcome {
+        report,
+        end_to_end: None,
+    })
+}

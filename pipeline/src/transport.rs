@@ -1,0 +1,518 @@
+//! iceoryx2 transport: one publish-subscribe service plus one event service per edge.
+//!
+//! Service names are `<prefix><edge>` (default prefix `dynamo/cell0/`), the pub-sub and the
+//! event service of an edge share the name (iceoryx2 keys services by name and pattern).
+//! Every service is opened with the same quality of service ([`edge_qos`]), so the first
+//! process to open an edge creates it and every later one (a restarted stage, an external
+//! driver) opens it with compatible settings.
+//!
+//! Overflow: subscribers keep a small buffer with safe overflow (latest frame wins). A frame
+//! that is overwritten in a buffer, or skipped because a newer one was already waiting, is a
+//! drop; [`EdgeSubscriber`] counts every drop on its edge from sequence-number gaps, net of the
+//! frames the producer reports as lost further upstream ([`FrameHeader::frames_lost_upstream`]),
+//! so each lost frame is counted exactly once, on the edge where it was lost.
+
+use crate::frames::*;
+use crate::rt::now_ns;
+use crate::PipelineError;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+use std::cell::Cell;
+use std::fmt::Debug;
+
+/// The iceoryx2 service flavour: inter-process, owner-only permissions.
+pub type Ipc = ipc::Service;
+
+/// A pipeline edge (one pub-sub service + its wake-up event service).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Edge {
+    /// capture -> crop: [`CameraFrame`].
+    Camera,
+    /// crop -> infer (and cluster): [`CropTensor`].
+    Tensor,
+    /// infer -> cluster: [`AffordanceMaps`].
+    Affordance,
+    /// cluster -> reach: [`GraspCandidates`].
+    Candidates,
+    /// reach -> consumers (robot controller, monitor): [`GraspDecision`].
+    Decision,
+    /// robot bridge -> reach: [`RobotState`].
+    RobotState,
+}
+
+impl Edge {
+    /// Service name relative to the prefix.
+    pub fn name(self) -> &'static str {
+        match self {
+            Edge::Camera => "camera",
+            Edge::Tensor => "tensor",
+            Edge::Affordance => "affordance",
+            Edge::Candidates => "candidates",
+            Edge::Decision => "decision",
+            Edge::RobotState => "robot_state",
+        }
+    }
+}
+
+/// Quality of service of an edge's pub-sub service.
+#[derive(Debug, Clone, Copy)]
+pub struct EdgeQos {
+    /// Samples each subscriber can queue before the oldest is overwritten.
+    pub subscriber_buffer: usize,
+    /// Samples a subscriber may hold at once (the cluster stage holds a tensor while it waits
+    /// for the matching affordance map).
+    pub subscriber_borrowed: usize,
+    /// Subscriber ports on the service.
+    pub max_subscribers: usize,
+    /// Publisher ports on the service (2: a restarted stage may open before the old port is
+    /// cleaned up).
+    pub max_publishers: usize,
+}
+
+/// The QoS of each edge. Large frame edges keep few subscribers to bound shared memory
+/// (each subscriber slot reserves buffer + borrowed samples in the publisher's segment).
+pub fn edge_qos(edge: Edge) -> EdgeQos {
+    match edge {
+        Edge::Camera => EdgeQos {
+            subscriber_buffer: 2,
+            subscriber_borrowed: 2,
+            max_subscribers: 4,
+            max_publishers: 2,
+        },
+        Edge::Tensor => EdgeQos {
+            subscriber_buffer: 4,
+            subscriber_borrowed: 2,
+            max_subscribers: 4,
+            max_publishers: 2,
+        },
+        Edge::RobotState => EdgeQos {
+            subscriber_buffer: 2,
+            subscriber_borrowed: 2,
+            max_subscribers: 8,
+            max_publishers: 2,
+        },
+        _ => EdgeQos {
+            subscriber_buffer: 4,
+            subscriber_borrowed: 2,
+            max_subscribers: 8,
+            max_publishers: 2,
+        },
+    }
+}
+
+/// A payload type that travels on an edge.
+pub trait EdgePayload: Debug + ZeroCopySend + 'static {
+    /// The edge it travels on.
+    const EDGE: Edge;
+    /// Validation of a sample written by another process (sizes, counts, finite numbers).
+    fn validate(&self) -> Result<(), RejectReason>;
+}
+
+impl EdgePayload for CameraFrame {
+    const EDGE: Edge = Edge::Camera;
+    fn validate(&self) -> Result<(), RejectReason> {
+        CameraFrame::validate(self)
+    }
+}
+impl EdgePayload for CropTensor {
+    const EDGE: Edge = Edge::Tensor;
+    fn validate(&self) -> Result<(), RejectReason> {
+        CropTensor::validate(self)
+    }
+}
+impl EdgePayload for AffordanceMaps {
+    const EDGE: Edge = Edge::Affordance;
+    fn validate(&self) -> Result<(), RejectReason> {
+        AffordanceMaps::validate(self)
+    }
+}
+impl EdgePayload for GraspCandidates {
+    const EDGE: Edge = Edge::Candidates;
+    fn validate(&self) -> Result<(), RejectReason> {
+        GraspCandidates::validate(self)
+    }
+}
+impl EdgePayload for GraspDecision {
+    const EDGE: Edge = Edge::Decision;
+    fn validate(&self) -> Result<(), RejectReason> {
+        if DecisionStatus::from_code(self.status).is_none() {
+            return Err(RejectReason::CorruptSample);
+        }
+        Ok(())
+    }
+}
+impl EdgePayload for RobotState {
+    const EDGE: Edge = Edge::RobotState;
+    fn validate(&self) -> Result<(), RejectReason> {
+        if self.is_valid() {
+            Ok(())
+        } else {
+            Err(RejectReason::CorruptSample)
+        }
+    }
+}
+
+/// Where the services live: the service-name prefix and the iceoryx2 configuration.
+#[derive(Debug, Clone)]
+pub struct Transport {
+    prefix: String,
+    iox: iceoryx2::config::Config,
+}
+
+fn transport_err(what: impl Into<String>, e: impl Debug) -> PipelineError {
+    PipelineError::Transport {
+        what: what.into(),
+        detail: format!("{e:?}"),
+    }
+}
+
+impl Transport {
+    /// A transport with a service prefix (`dynamo/cell0/`) and an iceoryx2 file prefix for
+    /// /dev/shm and /tmp/iceoryx2 entries (iceoryx2's default is `iox2_`; tests use a unique
+    /// one per run so parallel runs never share services and cleanup can be checked).
+    pub fn new(service_prefix: &str, file_prefix: &str) -> Result<Self, PipelineError> {
+        let mut iox = iceoryx2::config::Config::default();
+        iox.global.prefix = FileName::new(file_prefix.as_bytes())
+            .map_err(|e| transport_err(format!("iceoryx2 file prefix {file_prefix:?}"), e))?;
+        Ok(Self {
+            prefix: service_prefix.to_string(),
+            iox,
+        })
+    }
+
+    /// From the pipeline configuration.
+    pub fn from_config(cfg: &dynamo_rt_config::Config) -> Result<Self, PipelineError> {
+        Self::new(
+            &cfg.pipeline.service_prefix(),
+            &cfg.pipeline.iceoryx2_file_prefix,
+        )
+    }
+
+    /// Service-name prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The iceoryx2 configuration (file prefix, directories).
+    pub fn iceoryx2_config(&self) -> &iceoryx2::config::Config {
+        &self.iox
+    }
+
+    /// Full service name of an edge.
+    pub fn service_name(&self, edge: Edge) -> String {
+        format!("{}{}", self.prefix, edge.name())
+    }
+
+    /// Create a node (one per stage thread or process). Signal handling is disabled: the
+    /// pipeline installs its own SIGINT/SIGTERM handling so shutdown stays in its hands.
+    pub fn node(&self, name: &str) -> Result<Node<Ipc>, PipelineError> {
+        let node_name =
+            NodeName::new(name).map_err(|e| transport_err(format!("node name {name:?}"), e))?;
+        NodeBuilder::new()
+            .name(&node_name)
+            .config(&self.iox)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(|e| transport_err(format!("creating node {name:?}"), e))
+    }
+
+    fn pubsub<T: EdgePayload>(
+        &self,
+        node: &Node<Ipc>,
+        edge: Edge,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, FrameHeader>,
+        PipelineError,
+    > {
+        let name = self.service_name(edge);
+        let service_name: ServiceName = name
+            .as_str()
+            .try_into()
+            .map_err(|e| transport_err(format!("service name {name:?}"), e))?;
+        let q = edge_qos(edge);
+        node.service_builder(&service_name)
+            .publish_subscribe::<T>()
+            .user_header::<FrameHeader>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(q.subscriber_buffer)
+            .subscriber_max_borrowed_samples(q.subscriber_borrowed)
+            .max_subscribers(q.max_subscribers)
+            .max_publishers(q.max_publishers)
+            .history_size(0)
+            .open_or_create()
+            .map_err(|e| transport_err(format!("opening publish-subscribe service {name:?}"), e))
+    }
+
+    fn event(
+        &self,
+        node: &Node<Ipc>,
+        edge: Edge,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, PipelineError> {
+        let name = self.service_name(edge);
+        let service_name: ServiceName = name
+            .as_str()
+            .try_into()
+            .map_err(|e| transport_err(format!("service name {name:?}"), e))?;
+        node.service_builder(&service_name)
+            .event()
+            .max_notifiers(8)
+            .max_listeners(8)
+            .open_or_create()
+            .map_err(|e| transport_err(format!("opening event service {name:?}"), e))
+    }
+
+    /// Publisher (and wake-up notifier) of an edge.
+    pub fn publisher<T: EdgePayload>(
+        &self,
+        node: &Node<Ipc>,
+    ) -> Result<EdgePublisher<T>, PipelineError> {
+        let edge = T::EDGE;
+        let publisher = self
+            .pubsub::<T>(node, edge)?
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| transport_err(format!("publisher on {:?}", self.service_name(edge)), e))?;
+        let notifier = self
+            .event(node, edge)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| transport_err(format!("notifier on {:?}", self.service_name(edge)), e))?;
+        Ok(EdgePublisher {
+            publisher,
+            notifier,
+            published: 0,
+        })
+    }
+
+    /// Subscriber (and wake-up listener) of an edge.
+    pub fn subscriber<T: EdgePayload>(
+        &self,
+        node: &Node<Ipc>,
+    ) -> Result<EdgeSubscriber<T>, PipelineError> {
+        let edge = T::EDGE;
+        let subscriber = self
+            .pubsub::<T>(node, edge)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| {
+                transport_err(format!("subscriber on {:?}", self.service_name(edge)), e)
+            })?;
+        let listener = self
+            .event(node, edge)?
+            .listener_builder()
+            .create()
+            .map_err(|e| transport_err(format!("listener on {:?}", self.service_name(edge)), e))?;
+        Ok(EdgeSubscriber {
+            subscriber,
+            listener,
+            tracker: Cell::new(DropTracker::default()),
+            received: Cell::new(0),
+        })
+    }
+}
+
+/// Sending side of an edge.
+pub struct EdgePublisher<T: EdgePayload> {
+    publisher: Publisher<Ipc, T, FrameHeader>,
+    notifier: Notifier<Ipc>,
+    published: u64,
+}
+
+/// A loaned output sample, written in place in shared memory.
+pub type OutSample<T> = SampleMut<Ipc, T, FrameHeader>;
+/// A received input sample, read in place from shared memory.
+pub type InSample<T> = Sample<Ipc, T, FrameHeader>;
+
+impl<T: EdgePayload> EdgePublisher<T> {
+    /// Loan a sample from the shared-memory segment to write the payload in place.
+    ///
+    /// The payload is not zeroed (a 2.25 MiB memset per frame would cost more than the copy the
+    /// transport avoids). Every payload type is plain integers and floats, for which any bit
+    /// pattern is a valid value, and the segment's memory was zero-filled by the kernel when it
+    /// was mapped and is only ever written with such values: producers overwrite the fields and
+    /// the pixel prefix they publish, consumers read only what the sizes in the payload cover.
+    pub fn loan(&self) -> Result<OutSample<T>, PipelineError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| transport_err("loaning a sample", e))?;
+        // SAFETY: see above: all-POD payload in kernel-initialised shared memory.
+        Ok(unsafe { sample.assume_init() })
+    }
+
+    /// Stamp the header's publish time, send, and wake the subscribers; returns the publish
+    /// time (CLOCK_MONOTONIC ns).
+    pub fn send(
+        &mut self,
+        mut sample: OutSample<T>,
+        mut header: FrameHeader,
+    ) -> Result<u64, PipelineError> {
+        let publish_time_ns = now_ns();
+        header.publish_time_ns = publish_time_ns;
+        *sample.user_header_mut() = header;
+        sample
+            .send()
+            .map_err(|e| transport_err("sending a sample", e))?;
+        self.published += 1;
+        // A notify failure only delays wake-up until the subscriber's next timeout.
+        let _ = self.notifier.notify();
+        Ok(publish_time_ns)
+    }
+
+    /// Samples sent so far.
+    pub fn published(&self) -> u64 {
+        self.published
+    }
+
+    /// Connect to subscribers that appeared since the last send.
+    pub fn update_connections(&self) {
+        let _ = self.publisher.update_connections();
+    }
+}
+
+/// Counts frames lost on one edge from sequence gaps, net of upstream losses.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct DropTracker {
+    last: Option<(u64, u64)>,
+    /// Frames lost on this edge so far.
+    pub drops: u64,
+}
+
+impl DropTracker {
+    /// Account for one received header (in arrival order).
+    pub fn observe(&mut self, header: &FrameHeader) {
+        let seq = header.sequence;
+        let lost_up = header.frames_lost_upstream;
+        if let Some((last_seq, last_lost_up)) = self.last {
+            if seq > last_seq {
+                let gap = seq - last_seq - 1;
+                let upstream_new = lost_up.saturating_sub(last_lost_up);
+                self.drops += gap.saturating_sub(upstream_new);
+            }
+            // seq <= last_seq: the producer restarted (sequence reset); resynchronise.
+        }
+        self.last = Some((seq, lost_up));
+    }
+
+    /// Forget the last sequence (the next header starts a new run).
+    pub fn reset(&mut self) {
+        self.last = None;
+    }
+}
+
+/// Receiving side of an edge.
+pub struct EdgeSubscriber<T: EdgePayload> {
+    subscriber: Subscriber<Ipc, T, FrameHeader>,
+    listener: Listener<Ipc>,
+    tracker: Cell<DropTracker>,
+    received: Cell<u64>,
+}
+
+impl<T: EdgePayload> EdgeSubscriber<T> {
+    fn observe(&self, header: &FrameHeader) {
+        let mut t = self.tracker.get();
+        t.observe(header);
+        self.tracker.set(t);
+        self.received.set(self.received.get() + 1);
+    }
+
+    /// The newest waiting sample, if any. Older waiting samples are released and counted as
+    /// drops (latest frame wins); gaps in the sequence are counted too.
+    pub fn latest(&self) -> Result<Option<InSample<T>>, PipelineError> {
+        let mut newest: Option<InSample<T>> = None;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(s)) => {
+                    self.observe(s.user_header());
+                    if newest.is_some() {
+                        // The one we held is stale now: a drop on this edge.
+                        self.add_drops(1);
+                    }
+                    newest = Some(s);
+                }
+                Ok(None) => return Ok(newest),
+                Err(e) => return Err(transport_err("receiving a sample", e)),
+            }
+        }
+    }
+
+    /// The oldest waiting sample (in-order consumption, for recorders and joins).
+    pub fn next(&self) -> Result<Option<InSample<T>>, PipelineError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => {
+                self.observe(s.user_header());
+                Ok(Some(s))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(transport_err("receiving a sample", e)),
+        }
+    }
+
+    /// Frames lost on this edge so far.
+    pub fn drops(&self) -> u64 {
+        self.tracker.get().drops
+    }
+
+    /// Count `n` frames as lost on this edge (e.g. a join that could not match them).
+    pub fn add_drops(&self, n: u64) {
+        let mut t = self.tracker.get();
+        t.drops += n;
+        self.tracker.set(t);
+    }
+
+    /// Samples received so far.
+    pub fn received(&self) -> u64 {
+        self.received.get()
+    }
+
+    /// The wake-up listener (attach it to a WaitSet).
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+
+    /// Consume pending wake-up events without blocking.
+    pub fn drain_events(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// Block until woken or `timeout` passes (bounded wait).
+    pub fn wait(&self, timeout: core::time::Duration) {
+        let _ = self.listener.timed_wait(|_| {}, timeout);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn h(seq: u64, lost: u64) -> FrameHeader {
+        FrameHeader {
+            sequence: seq,
+            frames_lost_upstream: lost,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn drop_tracker_counts_only_local_losses() {
+        let mut t = DropTracker::default();
+        t.observe(&h(0, 0));
+        t.observe(&h(1, 0));
+        t.observe(&h(4, 0)); // 2 and 3 lost here
+        assert_eq!(t.drops, 2);
+        t.observe(&h(7, 2)); // 5, 6 lost upstream, not here
+        assert_eq!(t.drops, 2);
+        t.observe(&h(9, 2)); // 8 lost here
+        assert_eq!(t.drops, 3);
+        t.observe(&h(0, 0)); // producer restarted
+        t.observe(&h(1, 0));
+        assert_eq!(t.drops, 3);
+    }
+}

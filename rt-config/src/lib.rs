@@ -1,0 +1,821 @@
+//! dynamo-rt configuration: the TOML schema, its built-in defaults and its validation.
+//!
+//! `dynamo run` needs no file: [`Config::default`] is the embedded set-up (synthetic camera,
+//! seal scorer, UR16e). A file only names what differs; unknown keys are an error
+//! (`deny_unknown_fields`), so a typo never silently falls back to a default.
+//!
+//! Validation ([`Config::validate`]) runs before any stage starts and reports the first bad
+//! key with its value, e.g. `stages.crop.budget_us = 0: a budget must be > 0`.
+
+mod robot;
+
+pub use robot::{DhParams, RobotConfig, UrModel, JOINT_COUNT};
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The five pipeline stages, in frame order.
+pub const STAGE_NAMES: [&str; 5] = ["capture", "crop", "infer", "cluster", "reach"];
+
+/// A configuration problem, always naming the key and the offending value.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// File path as given.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The TOML did not parse or did not match the schema (unknown key, wrong type).
+    #[error("config file {path}: {message}")]
+    Parse {
+        /// File path as given.
+        path: String,
+        /// The parser's message, which names the key and its line.
+        message: String,
+    },
+    /// A key parsed but its value is not allowed.
+    #[error("{key} = {value}: {why}")]
+    Invalid {
+        /// Dotted key path, e.g. `stages.crop.core`.
+        key: String,
+        /// The offending value as written.
+        value: String,
+        /// What is allowed instead.
+        why: String,
+    },
+}
+
+fn invalid(key: impl Into<String>, value: impl ToString, why: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.into(),
+        value: value.to_string(),
+        why: why.into(),
+    }
+}
+
+/// The whole configuration of one pipeline instance (one robot cell).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Global settings: service prefix, rates, end-to-end budget, real-time privileges.
+    pub pipeline: PipelineConfig,
+    /// Per-stage thread placement, priority, budget and wake-up mode.
+    pub stages: StagesConfig,
+    /// Where frames come from.
+    pub camera: CameraConfig,
+    /// Point-cloud crop into the model's 4x256x256 tensor.
+    pub crop: CropConfig,
+    /// Affordance map producer.
+    pub infer: InferConfig,
+    /// Grasp point selection on the affordance map.
+    pub cluster: ClusterConfig,
+    /// Reachability and trajectory on the arm.
+    pub reach: ReachConfig,
+    /// The arm: kinematics and limits.
+    pub robot: RobotConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            pipeline: PipelineConfig::default(),
+            stages: StagesConfig::default(),
+            camera: CameraConfig::default(),
+            crop: CropConfig::default(),
+            infer: InferConfig::default(),
+            cluster: ClusterConfig::default(),
+            reach: ReachConfig::default(),
+            robot: RobotConfig::default(),
+        }
+    }
+}
+
+/// Global pipeline settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Robot cell name; part of the default service prefix `dynamo/<cell>/`.
+    pub cell: String,
+    /// Service-name prefix of every edge. Empty means `dynamo/<cell>/`.
+    pub prefix: String,
+    /// Prefix of iceoryx2's files in /dev/shm and /tmp/iceoryx2. External processes using
+    /// iceoryx2's default configuration expect its default, `iox2_`.
+    pub iceoryx2_file_prefix: String,
+    /// Camera frame rate in Hz (the synthetic and replay emulators publish at this rate).
+    pub camera_rate_hz: f64,
+    /// Deadline from exposure (capture time) to decision published, in microseconds.
+    pub end_to_end_budget_us: u64,
+    /// Lock all current and future pages in RAM (mlockall) at start-up.
+    pub mlockall: bool,
+    /// Fail at start-up when pinning, SCHED_FIFO or mlockall are not permitted (else warn).
+    pub require_rt: bool,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            cell: "cell0".into(),
+            prefix: String::new(),
+            iceoryx2_file_prefix: "iox2_".into(),
+            camera_rate_hz: 30.0,
+            end_to_end_budget_us: 33_000,
+            mlockall: false,
+            require_rt: false,
+        }
+    }
+}
+
+impl PipelineConfig {
+    /// The effective service prefix (always ends in `/`).
+    pub fn service_prefix(&self) -> String {
+        let mut p = if self.prefix.is_empty() {
+            format!("dynamo/{}/", self.cell)
+        } else {
+            self.prefix.clone()
+        };
+        if !p.ends_with('/') {
+            p.push('/');
+        }
+        p
+    }
+}
+
+/// How a stage thread waits for its input.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PollMode {
+    /// Sleep in an iceoryx2 WaitSet until the upstream's event wakes the thread.
+    Wait,
+    /// Spin on the subscriber (lowest latency, burns the core; pin it to an isolated one).
+    Busy,
+}
+
+/// Placement and budget of one stage thread.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StageConfig {
+    /// CPU core to pin the thread to; none = let the scheduler place it.
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority 1..=99; 0 = normal scheduling (SCHED_OTHER).
+    pub priority: u8,
+    /// Processing-time budget per frame in microseconds; a frame over it counts as a miss.
+    pub budget_us: u64,
+    /// Wake-up mode.
+    pub poll: PollMode,
+    /// Extra busy delay added to every frame, in microseconds: fault injection for HIL tests.
+    pub inject_delay_us: u64,
+}
+
+impl StageConfig {
+    fn with_budget(budget_us: u64) -> Self {
+        Self {
+            core: None,
+            priority: 0,
+            budget_us,
+            poll: PollMode::Wait,
+            inject_delay_us: 0,
+        }
+    }
+}
+
+impl Default for StageConfig {
+    fn default() -> Self {
+        Self::with_budget(5_000)
+    }
+}
+
+/// Per-stage settings, one table per stage.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StagesConfig {
+    /// Camera source: filling the frame into shared memory.
+    pub capture: StageConfig,
+    /// Point-cloud crop.
+    pub crop: StageConfig,
+    /// Affordance inference.
+    pub infer: StageConfig,
+    /// Clustering into candidates.
+    pub cluster: StageConfig,
+    /// Reachability and trajectory.
+    pub reach: StageConfig,
+}
+
+impl Default for StagesConfig {
+    fn default() -> Self {
+        Self {
+            capture: StageConfig::with_budget(3_000),
+            crop: StageConfig::with_budget(5_000),
+            infer: StageConfig::with_budget(15_000),
+            cluster: StageConfig::with_budget(3_000),
+            reach: StageConfig::with_budget(3_000),
+        }
+    }
+}
+
+impl StagesConfig {
+    /// The stage settings by stage name, in frame order.
+    pub fn by_name(&self) -> [(&'static str, &StageConfig); 5] {
+        [
+            ("capture", &self.capture),
+            ("crop", &self.crop),
+            ("infer", &self.infer),
+            ("cluster", &self.cluster),
+            ("reach", &self.reach),
+        ]
+    }
+
+    /// One stage's settings by name.
+    pub fn get(&self, name: &str) -> Option<&StageConfig> {
+        self.by_name()
+            .into_iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, c)| c)
+    }
+}
+
+/// Frame source.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraSource {
+    /// Built-in procedural bin scenes, ray cast ahead of time.
+    Synthetic,
+    /// A recorded directory (`camera.replay_dir`).
+    Replay,
+    /// An external driver process publishes into the camera service; no capture thread here.
+    External,
+}
+
+/// Camera and scene settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    /// Frame source.
+    pub source: CameraSource,
+    /// Recording directory for `source = "replay"`.
+    pub replay_dir: String,
+    /// Loop the recording when it ends.
+    pub replay_loop: bool,
+    /// Seed of the first synthetic scene; scene k uses seed + k.
+    pub seed: u64,
+    /// Number of distinct synthetic scenes rendered ahead at start-up (played in a loop).
+    pub scene_count: usize,
+    /// Image width in pixels (L515: 1024).
+    pub width: usize,
+    /// Image height in pixels (L515: 768).
+    pub height: usize,
+    /// Horizontal field of view in degrees (L515: about 70).
+    pub hfov_deg: f64,
+    /// Depth unit in metres (L515: 0.25 mm).
+    pub depth_unit_m: f64,
+    /// Gaussian depth noise sigma in metres.
+    pub noise_sigma_m: f64,
+    /// Fraction of pixels that read invalid (0) at random.
+    pub dropout: f64,
+    /// Hand-eye transform flange -> camera optical frame: translation in metres.
+    pub flange_camera_xyz_m: [f64; 3],
+    /// Hand-eye transform flange -> camera optical frame: rotation vector in radians.
+    pub flange_camera_rotvec_rad: [f64; 3],
+    /// Joint state (radians) of the fixed observation pose the synthetic scenes are seen from.
+    pub observation_pose_rad: [f64; 6],
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            source: CameraSource::Synthetic,
+            replay_dir: String::new(),
+            replay_loop: true,
+            seed: 1,
+            scene_count: 8,
+            width: 1024,
+            height: 768,
+            hfov_deg: 70.0,
+            depth_unit_m: 0.00025,
+            noise_sigma_m: 0.0009,
+            dropout: 0.002,
+            // Camera 60 mm ahead of and 40 mm beside the flange, looking along the flange z axis.
+            flange_camera_xyz_m: [0.0, -0.04, 0.06],
+            flange_camera_rotvec_rad: [0.0, 0.0, 0.0],
+            observation_pose_rad: robot::DEFAULT_OBSERVATION_POSE_RAD,
+        }
+    }
+}
+
+/// Crop mode.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CropMode {
+    /// The DYNAMO-GRASP preprocessing, bit for bit (for models trained on the original data).
+    Original,
+    /// A fixed physical window resampled to 256x256 (resolution independent).
+    Metric,
+}
+
+/// Crop settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CropConfig {
+    /// Crop mode.
+    pub mode: CropMode,
+    /// Side of the square window in metres (`metric` mode).
+    pub window_m: f64,
+    /// Depth (metres) written into cells without a valid surface (`metric` mode).
+    pub invalid_fill_depth_m: f64,
+    /// Depth readings beyond this are invalid, metres.
+    pub max_depth_m: f64,
+    /// Depth readings below this are invalid, metres (L515: 0.25 m).
+    pub min_depth_m: f64,
+}
+
+impl Default for CropConfig {
+    fn default() -> Self {
+        Self {
+            mode: CropMode::Metric,
+            window_m: 0.30,
+            invalid_fill_depth_m: 0.0,
+            max_depth_m: 9.0,
+            min_depth_m: 0.25,
+        }
+    }
+}
+
+/// What produces the affordance map.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Scorer {
+    /// The thesis' Centroid baseline: a single peak at the mask centroid.
+    Centroid,
+    /// DexNet-3.0-style analytic seal quality S_deform per cell.
+    Seal,
+    /// A learned ONNX model (`infer.model_path`).
+    Model,
+}
+
+/// Inference settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct InferConfig {
+    /// The affordance producer.
+    pub scorer: Scorer,
+    /// ONNX file for `scorer = "model"`.
+    pub model_path: String,
+    /// Suction cup radius in metres (EPick with a 40 mm cup: 20 mm).
+    pub cup_radius_m: f64,
+    /// Suction cup height in metres, normalising the rim's depth spread in S_deform.
+    pub cup_height_m: f64,
+    /// Neighbourhood radius of the surface-normal plane fit, metres.
+    pub normal_radius_m: f64,
+    /// Largest angle between the approach and the camera's optical axis, degrees (DexNet: 30).
+    pub max_approach_angle_deg: f64,
+}
+
+impl Default for InferConfig {
+    fn default() -> Self {
+        Self {
+            scorer: Scorer::Seal,
+            model_path: String::new(),
+            cup_radius_m: 0.020,
+            cup_height_m: 0.023,
+            normal_radius_m: 0.025,
+            max_approach_angle_deg: 30.0,
+        }
+    }
+}
+
+/// Grasp-point selection settings (the original post-processing).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    /// Below this map maximum the argmax pixel is taken directly.
+    pub argmax_below: f32,
+    /// Pixels at or above this score enter DBSCAN.
+    pub threshold: f32,
+    /// DBSCAN neighbourhood radius in pixels.
+    pub eps_px: f32,
+    /// DBSCAN core-point minimum neighbourhood size (the point itself included).
+    pub min_samples: usize,
+    /// Most candidates passed on (ranked by cluster mean score).
+    pub max_candidates: usize,
+    /// Candidates with a seal score below this are dropped (0 keeps all).
+    pub min_seal_score: f32,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        Self {
+            argmax_below: 0.7,
+            threshold: 0.9,
+            eps_px: 1.5,
+            min_samples: 5,
+            max_candidates: 8,
+            min_seal_score: 0.0,
+        }
+    }
+}
+
+/// Reach-stage settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReachConfig {
+    /// Pre-grasp stand-off along the approach, metres.
+    pub pregrasp_distance_m: f64,
+    /// Flange -> TCP (cup tip) translation, metres (EPick body + cup).
+    pub flange_tcp_xyz_m: [f64; 3],
+    /// Bin interior: centre in the robot base frame, metres.
+    pub bin_center_m: [f64; 3],
+    /// Bin interior: full size along base x, y, z, metres. The face toward -x is open.
+    pub bin_size_m: [f64; 3],
+    /// Bin wall thickness, metres.
+    pub bin_wall_m: f64,
+    /// Radius of the tool capsule (EPick body) for collision checks, metres.
+    pub tool_radius_m: f64,
+    /// Number of points checked along the straight approach.
+    pub approach_samples: usize,
+}
+
+impl Default for ReachConfig {
+    fn default() -> Self {
+        Self {
+            pregrasp_distance_m: 0.10,
+            flange_tcp_xyz_m: [0.0, 0.0, 0.175],
+            bin_center_m: robot::DEFAULT_BIN_CENTER_M,
+            bin_size_m: [0.30, 0.40, 0.25],
+            bin_wall_m: 0.01,
+            tool_radius_m: 0.04,
+            approach_samples: 8,
+        }
+    }
+}
+
+impl Config {
+    /// Parse a TOML text (unknown keys rejected) without validating values.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })
+    }
+
+    /// Read, parse and validate a TOML file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let cfg = Self::from_toml_str(&text, &path.display().to_string())?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The effective configuration as TOML (what `dynamo config print` shows).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Check every value; the first problem is returned, naming key and value.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_with_cpus(available_cpus())
+    }
+
+    /// [`Config::validate`] against a given CPU count (testable on any machine).
+    pub fn validate_with_cpus(&self, cpus: usize) -> Result<(), ConfigError> {
+        let p = &self.pipeline;
+        if p.cell.is_empty() && p.prefix.is_empty() {
+            return Err(invalid(
+                "pipeline.cell",
+                "\"\"",
+                "the cell name must not be empty when pipeline.prefix is empty",
+            ));
+        }
+        if !p.prefix.is_empty() && p.prefix.trim_matches('/').is_empty() {
+            return Err(invalid(
+                "pipeline.prefix",
+                format!("{:?}", p.prefix),
+                "the prefix must contain a name",
+            ));
+        }
+        let prefix = p.service_prefix();
+        if let Some(c) = prefix
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || "/_-.".contains(*c)))
+        {
+            return Err(invalid(
+                "pipeline.prefix",
+                format!("{prefix:?}"),
+                format!("character {c:?} not allowed (use letters, digits, / _ - .)"),
+            ));
+        }
+        let fp = &p.iceoryx2_file_prefix;
+        if fp.is_empty()
+            || fp.len() > 32
+            || !fp
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+        {
+            return Err(invalid(
+                "pipeline.iceoryx2_file_prefix",
+                format!("{fp:?}"),
+                "1..=32 characters of letters, digits, _ - .",
+            ));
+        }
+        if !(p.camera_rate_hz.is_finite() && p.camera_rate_hz > 0.0 && p.camera_rate_hz <= 1000.0) {
+            return Err(invalid(
+                "pipeline.camera_rate_hz",
+                p.camera_rate_hz,
+                "must be in (0, 1000]",
+            ));
+        }
+        if p.end_to_end_budget_us == 0 {
+            return Err(invalid(
+                "pipeline.end_to_end_budget_us",
+                0,
+                "a budget must be > 0",
+            ));
+        }
+        for (name, s) in self.stages.by_name() {
+            if s.budget_us == 0 {
+                return Err(invalid(
+                    format!("stages.{name}.budget_us"),
+                    0,
+                    "a budget must be > 0",
+                ));
+            }
+            if s.budget_us > 10_000_000 {
+                return Err(invalid(
+                    format!("stages.{name}.budget_us"),
+                    s.budget_us,
+                    "must be <= 10 s (the histograms' range)",
+                ));
+            }
+            if let Some(core) = s.core {
+                if core >= cpus {
+                    return Err(invalid(
+                        format!("stages.{name}.core"),
+                        core,
+                        format!(
+                            "this machine has {cpus} CPUs (valid core ids 0..={})",
+                            cpus - 1
+                        ),
+                    ));
+                }
+            }
+            if s.priority > 99 {
+                return Err(invalid(
+                    format!("stages.{name}.priority"),
+                    s.priority,
+                    "SCHED_FIFO priorities are 1..=99 (0 = normal scheduling)",
+                ));
+            }
+        }
+        let c = &self.camera;
+        if c.source == CameraSource::Replay && c.replay_dir.is_empty() {
+            return Err(invalid(
+                "camera.replay_dir",
+                "\"\"",
+                "camera.source = \"replay\" needs a recording directory",
+            ));
+        }
+        if c.width == 0 || c.width > 1024 {
+            return Err(invalid("camera.width", c.width, "must be in 1..=1024"));
+        }
+        if c.height == 0 || c.height > 768 {
+            return Err(invalid("camera.height", c.height, "must be in 1..=768"));
+        }
+        if !(c.hfov_deg > 1.0 && c.hfov_deg < 170.0) {
+            return Err(invalid(
+                "camera.hfov_deg",
+                c.hfov_deg,
+                "must be in (1, 170)",
+            ));
+        }
+        if !(c.depth_unit_m > 0.0 && c.depth_unit_m <= 0.01) {
+            return Err(invalid(
+                "camera.depth_unit_m",
+                c.depth_unit_m,
+                "must be in (0, 0.01] metres",
+            ));
+        }
+        if !(c.noise_sigma_m >= 0.0 && c.noise_sigma_m < 0.1) {
+            return Err(invalid(
+                "camera.noise_sigma_m",
+                c.noise_sigma_m,
+                "must be in [0, 0.1) metres",
+            ));
+        }
+        if !(c.dropout >= 0.0 && c.dropout < 1.0) {
+            return Err(invalid("camera.dropout", c.dropout, "must be in [0, 1)"));
+        }
+        if c.scene_count == 0 || c.scene_count > 256 {
+            return Err(invalid(
+                "camera.scene_count",
+                c.scene_count,
+                "must be in 1..=256",
+            ));
+        }
+        finite3("camera.flange_camera_xyz_m", &c.flange_camera_xyz_m)?;
+        finite3(
+            "camera.flange_camera_rotvec_rad",
+            &c.flange_camera_rotvec_rad,
+        )?;
+        let cr = &self.crop;
+        if !(cr.window_m > 0.01 && cr.window_m <= 2.0) {
+            return Err(invalid(
+                "crop.window_m",
+                cr.window_m,
+                "must be in (0.01, 2] metres",
+            ));
+        }
+        if !(cr.min_depth_m >= 0.0 && cr.min_depth_m < cr.max_depth_m) {
+            return Err(invalid(
+                "crop.min_depth_m",
+                cr.min_depth_m,
+                format!(
+                    "must be >= 0 and below crop.max_depth_m = {}",
+                    cr.max_depth_m
+                ),
+            ));
+        }
+        if !cr.invalid_fill_depth_m.is_finite() {
+            return Err(invalid(
+                "crop.invalid_fill_depth_m",
+                cr.invalid_fill_depth_m,
+                "must be finite",
+            ));
+        }
+        let i = &self.infer;
+        if !(i.cup_radius_m > 0.001 && i.cup_radius_m < 0.2) {
+            return Err(invalid(
+                "infer.cup_radius_m",
+                i.cup_radius_m,
+                "must be in (0.001, 0.2) metres",
+            ));
+        }
+        if !(i.cup_height_m > 0.0 && i.cup_height_m < 0.5) {
+            return Err(invalid(
+                "infer.cup_height_m",
+                i.cup_height_m,
+                "must be in (0, 0.5) metres",
+            ));
+        }
+        if !(i.normal_radius_m > 0.001 && i.normal_radius_m < 0.2) {
+            return Err(invalid(
+                "infer.normal_radius_m",
+                i.normal_radius_m,
+                "must be in (0.001, 0.2) metres",
+            ));
+        }
+        if !(i.max_approach_angle_deg > 0.0 && i.max_approach_angle_deg <= 90.0) {
+            return Err(invalid(
+                "infer.max_approach_angle_deg",
+                i.max_approach_angle_deg,
+                "must be in (0, 90]",
+            ));
+        }
+        if i.scorer == Scorer::Model && i.model_path.is_empty() {
+            return Err(invalid(
+                "infer.model_path",
+                "\"\"",
+                "infer.scorer = \"model\" needs an ONNX file",
+            ));
+        }
+        let k = &self.cluster;
+        if !(k.threshold > 0.0 && k.threshold <= 1.0) {
+            return Err(invalid(
+                "cluster.threshold",
+                k.threshold,
+                "must be in (0, 1]",
+            ));
+        }
+        if !(k.argmax_below >= 0.0 && k.argmax_below <= 1.0) {
+            return Err(invalid(
+                "cluster.argmax_below",
+                k.argmax_below,
+                "must be in [0, 1]",
+            ));
+        }
+        if !(k.eps_px >= 1.0 && k.eps_px <= 8.0) {
+            return Err(invalid(
+                "cluster.eps_px",
+                k.eps_px,
+                "must be in [1, 8] pixels",
+            ));
+        }
+        if k.min_samples == 0 {
+            return Err(invalid("cluster.min_samples", 0, "must be >= 1"));
+        }
+        if k.max_candidates == 0 || k.max_candidates > 16 {
+            return Err(invalid(
+                "cluster.max_candidates",
+                k.max_candidates,
+                "must be in 1..=16 (the candidates edge capacity)",
+            ));
+        }
+        if !(k.min_seal_score >= 0.0 && k.min_seal_score <= 1.0) {
+            return Err(invalid(
+                "cluster.min_seal_score",
+                k.min_seal_score,
+                "must be in [0, 1]",
+            ));
+        }
+        let r = &self.reach;
+        if !(r.pregrasp_distance_m >= 0.0 && r.pregrasp_distance_m <= 0.5) {
+            return Err(invalid(
+                "reach.pregrasp_distance_m",
+                r.pregrasp_distance_m,
+                "must be in [0, 0.5] metres",
+            ));
+        }
+        finite3("reach.flange_tcp_xyz_m", &r.flange_tcp_xyz_m)?;
+        finite3("reach.bin_center_m", &r.bin_center_m)?;
+        for (axis, v) in ["x", "y", "z"].iter().zip(r.bin_size_m) {
+            if !(v > 0.0 && v < 3.0) {
+                return Err(invalid(
+                    format!("reach.bin_size_m ({axis})"),
+                    v,
+                    "must be in (0, 3) metres",
+                ));
+            }
+        }
+        if r.approach_samples < 2 || r.approach_samples > 64 {
+            return Err(invalid(
+                "reach.approach_samples",
+                r.approach_samples,
+                "must be in 2..=64",
+            ));
+        }
+        self.robot.validate()?;
+        Ok(())
+    }
+}
+
+fn finite3(key: &str, v: &[f64; 3]) -> Result<(), ConfigError> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v:?}"), "must be finite"))
+    }
+}
+
+/// Number of CPUs this process may run on (the affinity mask), at least 1.
+pub fn available_cpus() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err_text(toml_text: &str) -> String {
+        match Config::from_toml_str(toml_text, "test.toml").and_then(|c| c.validate_with_cpus(2)) {
+            Ok(()) => panic!("expected an error for {toml_text}"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn defaults_validate_and_round_trip() {
+        let cfg = Config::default();
+        cfg.validate_with_cpus(1).unwrap();
+        let back = Config::from_toml_str(&cfg.to_toml(), "printed").unwrap();
+        assert_eq!(back, cfg);
+        assert_eq!(cfg.pipeline.service_prefix(), "dynamo/cell0/");
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let e = err_text("[stages.crop]\nbudgte_us = 5\n");
+        assert!(e.contains("budgte_us"), "{e}");
+    }
+
+    #[test]
+    fn zero_budget_is_named() {
+        let e = err_text("[stages.infer]\nbudget_us = 0\n");
+        assert!(e.contains("stages.infer.budget_us = 0"), "{e}");
+    }
+
+    #[test]
+    fn core_beyond_cpus_is_named() {
+        let e = err_text("[stages.reach]\ncore = 2\n");
+        assert!(e.contains("stages.reach.core = 2"), "{e}");
+        assert!(e.contains("2 CPUs"), "{e}");
+    }
+
+    #[test]
+    fn empty_prefix_is_named() {
+        let e = err_text("[pipeline]\nprefix = \"/\"\n");
+        assert!(e.contains("pipeline.prefix"), "{e}");
+        let e = err_text("[pipeline]\ncell = \"\"\n");
+        assert!(e.contains("pipeline.cell"), "{e}");
+    }
+
+    #[test]
+    fn bad_enum_value_is_named() {
+        let e = err_text("[infer]\nscorer = \"magic\"\n");
+        assert!(e.contains("magic"), "{e}");
+    }
+}

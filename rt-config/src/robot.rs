@@ -1,0 +1,224 @@
+//! The arm: Universal Robots e-Series DH parameters by model name, and joint limits.
+//!
+//! DH values are UR's published nominal tables (the same as ROS `ur_description`). Real arms
+//! carry factory-calibrated offsets of 1-15 mm; put the calibrated values into `[robot.dh]`.
+//!
+//! Acceleration and jerk: UR publishes no joint acceleration limits. The defaults are
+//! 4 rad/s^2 (below the 5 rad/s^2 MoveIt configs use, leaving margin for a 16 kg payload)
+//! and 20 rad/s^3 (full acceleration reached in 0.2 s, which keeps the approach smooth for the
+//! suction cup and well inside what the controller tracks at 500 Hz).
+
+use crate::{invalid, ConfigError};
+use serde::{Deserialize, Serialize};
+
+/// Joints of a UR arm.
+pub const JOINT_COUNT: usize = 6;
+
+/// The default observation pose the synthetic scenes are seen from (radians): flange at
+/// (0.25, -0.18, 0.30) m with its z axis along base +x, so the wrist camera looks horizontally
+/// into the bin's open face (image right = base -y, image down = base -z).
+pub const DEFAULT_OBSERVATION_POSE_RAD: [f64; 6] =
+    [-0.0426, -2.9483, 2.5269, 0.4215, -1.6134, 3.1416];
+
+/// Default bin interior centre in the base frame, metres (open face toward -x, the robot).
+pub const DEFAULT_BIN_CENTER_M: [f64; 3] = [0.75, -0.18, 0.30];
+
+/// Supported Universal Robots models.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum UrModel {
+    /// UR3e, 500 mm reach.
+    Ur3e,
+    /// UR5e, 850 mm reach.
+    Ur5e,
+    /// UR10e, 1300 mm reach.
+    Ur10e,
+    /// UR16e, 900 mm reach, 16 kg: the thesis' arm.
+    Ur16e,
+    /// UR20, 1750 mm reach.
+    Ur20,
+    /// UR30, 1300 mm reach.
+    Ur30,
+}
+
+impl UrModel {
+    /// Parse a model name (`ur16e`, case-insensitive).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name.to_ascii_lowercase().as_str() {
+            "ur3e" => Some(Self::Ur3e),
+            "ur5e" => Some(Self::Ur5e),
+            "ur10e" => Some(Self::Ur10e),
+            "ur16e" => Some(Self::Ur16e),
+            "ur20" => Some(Self::Ur20),
+            "ur30" => Some(Self::Ur30),
+            _ => None,
+        }
+    }
+
+    /// Nominal DH parameters (UR's published table).
+    pub fn dh(self) -> DhParams {
+        let (d1, a2, a3, d4, d5, d6) = match self {
+            Self::Ur3e => (0.15185, -0.24355, -0.2132, 0.13105, 0.08535, 0.0921),
+            Self::Ur5e => (0.1625, -0.425, -0.3922, 0.1333, 0.0997, 0.0996),
+            Self::Ur10e => (0.1807, -0.6127, -0.57155, 0.17415, 0.11985, 0.11655),
+            Self::Ur16e => (0.1807, -0.4784, -0.36, 0.17415, 0.11985, 0.11655),
+            Self::Ur20 => (0.2363, -0.862, -0.7287, 0.201, 0.1593, 0.1543),
+            Self::Ur30 => (0.2363, -0.637, -0.5037, 0.201, 0.1593, 0.1543),
+        };
+        DhParams {
+            d1,
+            a2,
+            a3,
+            d4,
+            d5,
+            d6,
+        }
+    }
+
+    /// Maximum joint speeds in deg/s from the data sheets (base, shoulder, elbow, wrists).
+    pub fn max_speed_deg_s(self) -> [f64; 6] {
+        match self {
+            Self::Ur3e => [180.0, 180.0, 180.0, 360.0, 360.0, 360.0],
+            Self::Ur5e => [180.0; 6],
+            Self::Ur10e | Self::Ur16e => [120.0, 120.0, 180.0, 180.0, 180.0, 180.0],
+            Self::Ur20 | Self::Ur30 => [120.0, 120.0, 150.0, 210.0, 210.0, 210.0],
+        }
+    }
+}
+
+/// The six non-zero DH parameters of a UR arm, metres (a1 = a4 = a5 = a6 = 0,
+/// alpha = [pi/2, 0, 0, pi/2, -pi/2, 0]).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DhParams {
+    /// Base to shoulder height.
+    pub d1: f64,
+    /// Upper-arm length (negative by UR's convention).
+    pub a2: f64,
+    /// Forearm length (negative by UR's convention).
+    pub a3: f64,
+    /// Wrist 1 offset.
+    pub d4: f64,
+    /// Wrist 2 offset.
+    pub d5: f64,
+    /// Wrist 3 to flange.
+    pub d6: f64,
+}
+
+/// The arm's kinematics and limits.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Model name; fills `dh` and `max_speed_deg_s` unless those are given.
+    pub model: UrModel,
+    /// DH parameters; none = the model's nominal table.
+    pub dh: Option<DhParams>,
+    /// Lower joint position limits, degrees.
+    pub min_position_deg: [f64; 6],
+    /// Upper joint position limits, degrees.
+    pub max_position_deg: [f64; 6],
+    /// Joint speed limits, deg/s; none = the model's data sheet.
+    pub max_speed_deg_s: Option<[f64; 6]>,
+    /// Joint acceleration limits, rad/s^2.
+    pub max_acceleration_rad_s2: [f64; 6],
+    /// Joint jerk limits, rad/s^3.
+    pub max_jerk_rad_s3: [f64; 6],
+    /// Joint state (radians) used when no robot-state service is configured.
+    pub home_pose_rad: [f64; 6],
+    /// Take the current joint state from the `robot_state` service (a robot bridge or the
+    /// emulator publishes it at 500 Hz); false = the arm rests at `home_pose_rad`.
+    pub state_from_service: bool,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            model: UrModel::Ur16e,
+            dh: None,
+            min_position_deg: [-360.0, -360.0, -180.0, -360.0, -360.0, -360.0],
+            max_position_deg: [360.0, 360.0, 180.0, 360.0, 360.0, 360.0],
+            max_speed_deg_s: None,
+            max_acceleration_rad_s2: [4.0; 6],
+            max_jerk_rad_s3: [20.0; 6],
+            home_pose_rad: DEFAULT_OBSERVATION_POSE_RAD,
+            state_from_service: false,
+        }
+    }
+}
+
+impl RobotConfig {
+    /// Effective DH parameters.
+    pub fn dh_params(&self) -> DhParams {
+        self.dh.unwrap_or_else(|| self.model.dh())
+    }
+
+    /// Effective speed limits in rad/s.
+    pub fn max_speed_rad_s(&self) -> [f64; 6] {
+        self.max_speed_deg_s
+            .unwrap_or_else(|| self.model.max_speed_deg_s())
+            .map(f64::to_radians)
+    }
+
+    /// Joint position limits in radians, (min, max).
+    pub fn position_limits_rad(&self) -> ([f64; 6], [f64; 6]) {
+        (
+            self.min_position_deg.map(f64::to_radians),
+            self.max_position_deg.map(f64::to_radians),
+        )
+    }
+
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        let dh = self.dh_params();
+        for (k, v) in [
+            ("d1", dh.d1),
+            ("a2", dh.a2),
+            ("a3", dh.a3),
+            ("d4", dh.d4),
+            ("d5", dh.d5),
+            ("d6", dh.d6),
+        ] {
+            if !v.is_finite() || v.abs() > 3.0 {
+                return Err(invalid(
+                    format!("robot.dh.{k}"),
+                    v,
+                    "must be finite, |v| <= 3 m",
+                ));
+            }
+        }
+        for j in 0..JOINT_COUNT {
+            let (lo, hi) = (self.min_position_deg[j], self.max_position_deg[j]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi && lo >= -720.0 && hi <= 720.0) {
+                return Err(invalid(
+                    format!("robot.min_position_deg[{j}] / max_position_deg[{j}]"),
+                    format!("{lo} / {hi}"),
+                    "need finite -720 <= min < max <= 720",
+                ));
+            }
+            let q = self.home_pose_rad[j];
+            if !(q.is_finite() && q >= lo.to_radians() && q <= hi.to_radians()) {
+                return Err(invalid(
+                    format!("robot.home_pose_rad[{j}]"),
+                    q,
+                    "must be finite and within the joint limits",
+                ));
+            }
+        }
+        for (key, arr) in [
+            ("robot.max_speed_deg_s", self.max_speed_rad_s()),
+            (
+                "robot.max_acceleration_rad_s2",
+                self.max_acceleration_rad_s2,
+            ),
+            ("robot.max_jerk_rad_s3", self.max_jerk_rad_s3),
+        ] {
+            if let Some((j, v)) = arr
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !(v.is_finite() && **v > 0.0))
+            {
+                return Err(invalid(format!("{key}[{j}]"), v, "must be finite and > 0"));
+            }
+        }
+        Ok(())
+    }
+}

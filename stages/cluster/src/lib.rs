@@ -1,0 +1,316 @@
+//! Cluster stage: the affordance map becomes ranked grasp candidates, exactly as the original
+//! DYNAMO-GRASP post-processing does (FACTS.md section 1, `dynamo_grasp_policy.py`):
+//!
+//! 1. multiply the map by the target mask;
+//! 2. if its maximum is below `argmax_below` (0.7): the argmax cell (first in row-major order)
+//!    is the only candidate;
+//! 3. else DBSCAN (eps 1.5 px, min_samples 5, [`dbscan`]) over the cells scoring at least
+//!    `threshold` (0.9); noise is ignored; clusters are ranked by mean score (ties: the earlier
+//!    cluster), and each cluster's grasp cell is its mean coordinate, truncated to integers as
+//!    the original's `astype(np.int16)` does;
+//! 4. if DBSCAN finds no cluster: the mean coordinate of all cells holding the maximum (the
+//!    original's fallback);
+//! 5. for each candidate: p = the cell's point (or the nearest valid target cell, when the
+//!    mean falls on a hole), v = minus the surface normal fitted over the normal radius, and
+//!    the seal score S_deform at p; candidates below `min_seal_score` are dropped, order kept.
+//!
+//! A map whose maximum is 0 on the target yields no candidate (the original would return an
+//! arbitrary pixel).
+
+pub mod dbscan;
+
+use dbscan::GridDbscan;
+use dynamo_crop::normals::normal_at;
+use dynamo_infer::seal::{seal_score, SealParams};
+use dynamo_pipeline::frames::*;
+use dynamo_pipeline::runtime::{Stage, StageEnv};
+use dynamo_pipeline::transport::{EdgeSubscriber, InSample};
+use dynamo_pipeline::PipelineError;
+use dynamo_rt_config::{ClusterConfig, InferConfig};
+
+/// How far (cells) to look for a valid target cell when a candidate falls on a hole.
+const HOLE_SEARCH_CELLS: i32 = 6;
+
+/// One ranked cluster before geometry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RankedPick {
+    /// Grasp cell row.
+    pub row: usize,
+    /// Grasp cell column.
+    pub col: usize,
+    /// Mean score (or the max value).
+    pub score: f32,
+    /// Cells in the cluster.
+    pub size: u32,
+}
+
+/// The post-processing with its preallocated buffers.
+pub struct Selector {
+    cfg: ClusterConfig,
+    dbscan: GridDbscan,
+    masked: Vec<f32>,
+    selected: Vec<bool>,
+    sums: Vec<(f64, f64, f64, u32)>,
+    picks: Vec<RankedPick>,
+}
+
+impl Selector {
+    /// Preallocate.
+    pub fn new(cfg: &ClusterConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            dbscan: GridDbscan::new(cfg.eps_px, cfg.min_samples),
+            masked: vec![0.0; GRID_CELLS],
+            selected: vec![false; GRID_CELLS],
+            sums: Vec::with_capacity(GRID_CELLS),
+            picks: Vec::with_capacity(GRID_CELLS),
+        }
+    }
+
+    /// DBSCAN labels of the last run (per cell; see [`dbscan`] for the codes).
+    pub fn labels(&self) -> &[i32] {
+        &self.dbscan.labels
+    }
+
+    /// Rank grasp cells for a map and a mask (both 256x256, row-major). Returns the picks,
+    /// best first (all clusters, not yet truncated to `max_candidates`).
+    pub fn rank(&mut self, map: &[f32], mask: &[f32]) -> &[RankedPick] {
+        self.picks.clear();
+        for d in self.dbscan.labels.iter_mut() {
+            *d = dbscan::UNSELECTED;
+        }
+        let mut max = f32::NEG_INFINITY;
+        for i in 0..GRID_CELLS {
+            let v = map[i] * mask[i];
+            let v = if v.is_finite() { v } else { 0.0 };
+            self.masked[i] = v;
+            max = max.max(v);
+        }
+        if !(max > 0.0) {
+            return &self.picks;
+        }
+        if max < self.cfg.argmax_below {
+            let i = self
+                .masked
+                .iter()
+                .position(|&v| v == max)
+                .expect("max exists");
+            self.picks.push(RankedPick {
+                row: i / GRID,
+                col: i % GRID,
+                score: max,
+                size: 1,
+            });
+            return &self.picks;
+        }
+        for i in 0..GRID_CELLS {
+            self.selected[i] = self.masked[i] >= self.cfg.threshold;
+        }
+        let n = self.dbscan.run(&self.selected);
+        self.sums.clear();
+        self.sums.resize(n, (0.0, 0.0, 0.0, 0));
+        for i in 0..GRID_CELLS {
+            let l = self.dbscan.labels[i];
+            if l >= 0 {
+                let s = &mut self.sums[l as usize];
+                s.0 += (i / GRID) as f64;
+                s.1 += (i % GRID) as f64;
+                s.2 += self.masked[i] as f64;
+                s.3 += 1;
+            }
+        }
+        for s in &self.sums {
+            let k = s.3 as f64;
+            self.picks.push(RankedPick {
+                row: (s.0 / k) as usize,
+                col: (s.1 / k) as usize,
+                score: (s.2 / k) as f32,
+                size: s.3,
+            });
+        }
+        // Stable: equal means keep cluster order (the original's strict '>' keeps the first).
+        self.picks.sort_by(|a, b| b.score.total_cmp(&a.score));
+        if self.picks.is_empty() {
+            let (mut sr, mut sc, mut k) = (0f64, 0f64, 0u32);
+            for (i, &v) in self.masked.iter().enumerate() {
+                if v == max {
+                    sr += (i / GRID) as f64;
+                    sc += (i % GRID) as f64;
+                    k += 1;
+                }
+            }
+            self.picks.push(RankedPick {
+                row: (sr / k as f64) as usize,
+                col: (sc / k as f64) as usize,
+                score: max,
+                size: k,
+            });
+        }
+        &self.picks
+    }
+}
+
+fn is_target_surface(t: &CropTensor, cell: usize) -> bool {
+    t.valid[cell] != 0 && t.data[3 * GRID_CELLS + cell] > 0.5
+}
+
+/// The nearest valid target cell to (row, col) within a few cells (ring search).
+pub fn nearest_surface_cell(t: &CropTensor, row: usize, col: usize) -> Option<(usize, usize)> {
+    if is_target_surface(t, row * GRID + col) {
+        return Some((row, col));
+    }
+    let mut best: Option<(i32, usize, usize)> = None;
+    for dr in -HOLE_SEARCH_CELLS..=HOLE_SEARCH_CELLS {
+        for dc in -HOLE_SEARCH_CELLS..=HOLE_SEARCH_CELLS {
+            let (r, c) = (row as i32 + dr, col as i32 + dc);
+            if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+                continue;
+            }
+            let d = dr * dr + dc * dc;
+            if is_target_surface(t, r as usize * GRID + c as usize)
+                && best.is_none_or(|(bd, _, _)| d < bd)
+            {
+                best = Some((d, r as usize, c as usize));
+            }
+        }
+    }
+    best.map(|(_, r, c)| (r, c))
+}
+
+/// Turn ranked picks into candidates (p, v, seal score), dropping those without a surface or
+/// normal and those below the seal threshold. Returns the number written.
+pub fn candidates_from_picks(
+    t: &CropTensor,
+    picks: &[RankedPick],
+    cfg: &ClusterConfig,
+    seal: &SealParams,
+    normal_radius_m: f32,
+    out: &mut [GraspCandidate],
+) -> usize {
+    let mut n = 0;
+    let limit = cfg.max_candidates.min(out.len());
+    for pick in picks {
+        if n >= limit {
+            break;
+        }
+        let Some((r, c)) = nearest_surface_cell(t, pick.row, pick.col) else {
+            continue;
+        };
+        let Some(normal) = normal_at(t, r, c, normal_radius_m) else {
+            continue;
+        };
+        let p = t.point(r * GRID + c);
+        let s = seal_score(t, p, normal, seal);
+        if s < cfg.min_seal_score {
+            continue;
+        }
+        let (u, v) = t.grid_to_pixel.pixel(r as f32, c as f32);
+        out[n] = GraspCandidate {
+            pixel_u: u,
+            pixel_v: v,
+            cell_row: r as f32,
+            cell_col: c as f32,
+            point_m: p,
+            approach: [-normal[0], -normal[1], -normal[2]],
+            score: pick.score,
+            seal_score: s,
+            cluster_size: pick.size,
+            reserved: 0,
+        };
+        n += 1;
+    }
+    n
+}
+
+/// The cluster stage: affordance maps in (joined with their tensor by sequence number),
+/// candidates out.
+pub struct ClusterStage {
+    selector: Selector,
+    cfg: ClusterConfig,
+    seal: SealParams,
+    normal_radius_m: f32,
+    tensors: EdgeSubscriber<CropTensor>,
+    held: Option<InSample<CropTensor>>,
+}
+
+impl ClusterStage {
+    /// Preallocate and open the tensor side input on the stage's node.
+    pub fn new(
+        env: &StageEnv,
+        cfg: &ClusterConfig,
+        infer: &InferConfig,
+    ) -> Result<Self, PipelineError> {
+        Ok(Self {
+            selector: Selector::new(cfg),
+            cfg: cfg.clone(),
+            seal: SealParams::from_config(infer),
+            normal_radius_m: infer.normal_radius_m as f32,
+            tensors: env.transport.subscriber::<CropTensor>(env.node)?,
+            held: None,
+        })
+    }
+
+    /// Find the tensor of `sequence` among the held and waiting samples.
+    fn take_tensor(&mut self, sequence: u64) -> Result<bool, PipelineError> {
+        loop {
+            if let Some(h) = &self.held {
+                let s = h.user_header().sequence;
+                if s == sequence {
+                    return Ok(true);
+                }
+                if s > sequence {
+                    return Ok(false); // newer already: this frame's tensor is gone
+                }
+            }
+            match self.tensors.next()? {
+                Some(s) => self.held = Some(s),
+                None => {
+                    self.held = None;
+                    return Ok(false);
+                }
+            }
+        }
+    }
+}
+
+impl Stage for ClusterStage {
+    type Input = AffordanceMaps;
+    type Output = GraspCandidates;
+
+    fn process(
+        &mut self,
+        h: &FrameHeader,
+        input: &AffordanceMaps,
+        out: &mut GraspCandidates,
+    ) -> Result<(), RejectReason> {
+        out.count = 0;
+        if !self
+            .take_tensor(h.sequence)
+            .map_err(|_| RejectReason::CorruptSample)?
+        {
+            return Err(RejectReason::TensorUnavailable);
+        }
+        let tensor_sample = self.held.as_ref().expect("take_tensor found it");
+        let t = tensor_sample.payload();
+        if t.validate().is_err() {
+            return Err(RejectReason::CorruptSample);
+        }
+        out.joint_positions_rad = t.joint_positions_rad;
+        out.target_id = t.target_id;
+        let picks = self.selector.rank(input.affordance(), t.channel(3));
+        out.count = candidates_from_picks(
+            t,
+            picks,
+            &self.cfg,
+            &self.seal,
+            self.normal_radius_m,
+            &mut out.candidates,
+        ) as u32;
+        Ok(())
+    }
+
+    fn reject(&mut self, _h: &FrameHeader, _r: RejectReason, out: &mut GraspCandidates) {
+        out.count = 0;
+        out.joint_positions_rad = [0.0; JOINTS];
+    }
+}

@@ -1,0 +1,292 @@
+//! Surface normals of the cropped point cloud, oriented toward the camera.
+//!
+//! A normal is the smallest-eigenvalue eigenvector of the covariance of the target's measured
+//! points around a cell (a plane fit). Two estimators share that core:
+//! - [`NormalMap`] for every target cell at once (the seal scorer): summed-area tables of the
+//!   ten point moments give each cell's covariance over a square window in O(1), with the
+//!   window's half-size chosen per cell so it spans the fit radius at that cell's depth.
+//!   Building it is O(cells), independent of the radius; no KD-tree.
+//! - [`normal_at`] for single points (grasp candidates): the exact neighbourhood, the target
+//!   points within the fit radius in 3D, like the original's radius search.
+//!
+//! Only target cells with valid depth take part, so a normal never mixes the target with the
+//! bin or a neighbouring object at its silhouette.
+
+use dynamo_pipeline::frames::{CropTensor, GRID, GRID_CELLS};
+
+/// Smallest window half-size in cells.
+const MIN_HALF: usize = 1;
+/// Largest window half-size in cells.
+const MAX_HALF: usize = 64;
+/// Fewest points for a plane fit.
+const MIN_POINTS: f64 = 6.0;
+
+/// Unit eigenvector of the smallest eigenvalue of a symmetric 3x3 matrix, or `None` if the
+/// matrix does not define one plane (fewer than two spread directions).
+pub fn smallest_eigenvector(a: [[f64; 3]; 3]) -> Option<[f64; 3]> {
+    let p1 = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
+    let q = (a[0][0] + a[1][1] + a[2][2]) / 3.0;
+    let eig_min = if p1 <= 1e-300 {
+        a[0][0].min(a[1][1]).min(a[2][2])
+    } else {
+        let p2 = (a[0][0] - q).powi(2) + (a[1][1] - q).powi(2) + (a[2][2] - q).powi(2) + 2.0 * p1;
+        let p = (p2 / 6.0).sqrt();
+        let b = |i: usize, j: usize| (a[i][j] - if i == j { q } else { 0.0 }) / p;
+        let det = b(0, 0) * (b(1, 1) * b(2, 2) - b(1, 2) * b(2, 1))
+            - b(0, 1) * (b(1, 0) * b(2, 2) - b(1, 2) * b(2, 0))
+            + b(0, 2) * (b(1, 0) * b(2, 1) - b(1, 1) * b(2, 0));
+        let r = (det / 2.0).clamp(-1.0, 1.0);
+        let phi = r.acos() / 3.0;
+        q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()
+    };
+    let m = [
+        [a[0][0] - eig_min, a[0][1], a[0][2]],
+        [a[1][0], a[1][1] - eig_min, a[1][2]],
+        [a[2][0], a[2][1], a[2][2] - eig_min],
+    ];
+    let cross = |u: [f64; 3], v: [f64; 3]| {
+        [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ]
+    };
+    let candidates = [cross(m[0], m[1]), cross(m[0], m[2]), cross(m[1], m[2])];
+    let norm2 = |v: &[f64; 3]| v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    let best = candidates
+        .iter()
+        .max_by(|x, y| norm2(x).total_cmp(&norm2(y)))
+        .copied()?;
+    let n2 = norm2(&best);
+    let scale = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
+    if !(n2 > 1e-24 * scale * scale * scale * scale) || !n2.is_finite() {
+        return None;
+    }
+    let n = n2.sqrt();
+    Some([best[0] / n, best[1] / n, best[2] / n])
+}
+
+/// Orient a normal toward the camera (origin of the camera frame): n . p < 0.
+fn toward_camera(n: [f64; 3], p: [f32; 3]) -> [f32; 3] {
+    let dot = n[0] * p[0] as f64 + n[1] * p[1] as f64 + n[2] * p[2] as f64;
+    let s = if dot > 0.0 { -1.0 } else { 1.0 };
+    [(s * n[0]) as f32, (s * n[1]) as f32, (s * n[2]) as f32]
+}
+
+/// Metres spanned by one grid cell at depth `z`.
+fn cell_size_m(t: &CropTensor, z: f32) -> f32 {
+    z * t.grid_to_pixel.step_px / t.intrinsics[0].max(1e-6)
+}
+
+fn is_surface(t: &CropTensor, cell: usize) -> bool {
+    t.valid[cell] != 0 && t.data[3 * GRID_CELLS + cell] > 0.5
+}
+
+/// Covariance from moment sums (n, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz).
+fn covariance(s: &[f64; 10]) -> [[f64; 3]; 3] {
+    let n = s[0];
+    let (mx, my, mz) = (s[1] / n, s[2] / n, s[3] / n);
+    let cxx = s[4] / n - mx * mx;
+    let cxy = s[5] / n - mx * my;
+    let cxz = s[6] / n - mx * mz;
+    let cyy = s[7] / n - my * my;
+    let cyz = s[8] / n - my * mz;
+    let czz = s[9] / n - mz * mz;
+    [[cxx, cxy, cxz], [cxy, cyy, cyz], [cxz, cyz, czz]]
+}
+
+/// Normals of all target cells of one tensor, preallocated once.
+pub struct NormalMap {
+    /// Summed-area tables, (GRID+1)^2 entries of 10 moments each.
+    sat: Vec<[f64; 10]>,
+    /// Unit normal per cell (camera frame), valid where `has_normal`.
+    pub normals: Vec<[f32; 3]>,
+    /// 1 where a normal was computed.
+    pub has_normal: Vec<u8>,
+}
+
+impl Default for NormalMap {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl NormalMap {
+    /// Allocate for a 256x256 grid.
+    pub fn new() -> Self {
+        Self {
+            sat: vec![[0.0; 10]; (GRID + 1) * (GRID + 1)],
+            normals: vec![[0.0; 3]; GRID_CELLS],
+            has_normal: vec![0; GRID_CELLS],
+        }
+    }
+
+    /// Compute normals for every target cell with a fit radius of `radius_m`.
+    pub fn compute(&mut self, t: &CropTensor, radius_m: f32) {
+        let w = GRID + 1;
+        // Moments relative to a reference point keep the f64 sums well conditioned.
+        let reference = reference_point(t);
+        for r in 0..GRID {
+            let mut row = [0.0f64; 10];
+            for c in 0..GRID {
+                let cell = r * GRID + c;
+                if is_surface(t, cell) {
+                    let p = t.point(cell);
+                    let (x, y, z) = (
+                        (p[0] - reference[0]) as f64,
+                        (p[1] - reference[1]) as f64,
+                        (p[2] - reference[2]) as f64,
+                    );
+                    let m = [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z];
+                    for k in 0..10 {
+                        row[k] += m[k];
+                    }
+                }
+                let above = self.sat[r * w + c + 1];
+                let dst = &mut self.sat[(r + 1) * w + c + 1];
+                for k in 0..10 {
+                    dst[k] = above[k] + row[k];
+                }
+            }
+        }
+        for cell in 0..GRID_CELLS {
+            self.has_normal[cell] = 0;
+            if !is_surface(t, cell) {
+                continue;
+            }
+            let (r, c) = (cell / GRID, cell % GRID);
+            let p = t.point(cell);
+            let half =
+                ((radius_m / cell_size_m(t, p[2])).round() as usize).clamp(MIN_HALF, MAX_HALF);
+            let (r0, r1) = (r.saturating_sub(half), (r + half + 1).min(GRID));
+            let (c0, c1) = (c.saturating_sub(half), (c + half + 1).min(GRID));
+            let mut s = [0.0f64; 10];
+            for (k, v) in s.iter_mut().enumerate() {
+                *v = self.sat[r1 * w + c1][k] - self.sat[r0 * w + c1][k] - self.sat[r1 * w + c0][k]
+                    + self.sat[r0 * w + c0][k];
+            }
+            if s[0] < MIN_POINTS {
+                continue;
+            }
+            if let Some(n) = smallest_eigenvector(covariance(&s)) {
+                self.normals[cell] = toward_camera(n, p);
+                self.has_normal[cell] = 1;
+            }
+        }
+    }
+
+    /// The normal of a cell, if computed.
+    pub fn get(&self, cell: usize) -> Option<[f32; 3]> {
+        (self.has_normal[cell] != 0).then(|| self.normals[cell])
+    }
+}
+
+fn reference_point(t: &CropTensor) -> [f32; 3] {
+    let c = (GRID / 2) * GRID + GRID / 2;
+    if t.valid[c] != 0 {
+        t.point(c)
+    } else {
+        [0.0, 0.0, t.data[2 * GRID_CELLS + c]]
+    }
+}
+
+/// The normal at one cell from the target points within `radius_m` in 3D (exact
+/// neighbourhood). `None` if the cell is not a target surface or the points fit no plane.
+pub fn normal_at(t: &CropTensor, row: usize, col: usize, radius_m: f32) -> Option<[f32; 3]> {
+    let cell = row * GRID + col;
+    if !is_surface(t, cell) {
+        return None;
+    }
+    let p = t.point(cell);
+    let half =
+        (((radius_m / cell_size_m(t, p[2])) * 1.5).ceil() as usize).clamp(MIN_HALF, MAX_HALF);
+    let (r0, r1) = (row.saturating_sub(half), (row + half + 1).min(GRID));
+    let (c0, c1) = (col.saturating_sub(half), (col + half + 1).min(GRID));
+    let r2 = radius_m * radius_m;
+    let mut s = [0.0f64; 10];
+    for r in r0..r1 {
+        for c in c0..c1 {
+            let k = r * GRID + c;
+            if !is_surface(t, k) {
+                continue;
+            }
+            let q = t.point(k);
+            let d = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+            if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > r2 {
+                continue;
+            }
+            let (x, y, z) = (d[0] as f64, d[1] as f64, d[2] as f64);
+            let m = [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z];
+            for i in 0..10 {
+                s[i] += m[i];
+            }
+        }
+    }
+    if s[0] < MIN_POINTS {
+        return None;
+    }
+    smallest_eigenvector(covariance(&s)).map(|n| toward_camera(n, p))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dynamo_pipeline::frames::{boxed_zeroed, GridToPixel};
+
+    /// A tensor holding the surface z = z0 + a x + b y seen by a camera with fx = 500,
+    /// 1 px per cell.
+    fn plane_tensor(z0: f32, a: f32, b: f32) -> Box<CropTensor> {
+        let mut t = boxed_zeroed::<CropTensor>();
+        t.intrinsics = [500.0, 500.0, 128.0, 128.0];
+        t.grid_to_pixel = GridToPixel {
+            origin_u: 0.0,
+            origin_v: 0.0,
+            step_px: 1.0,
+            reserved: 0.0,
+        };
+        for r in 0..GRID {
+            for c in 0..GRID {
+                let cell = r * GRID + c;
+                // Ray through the pixel, intersected with the plane.
+                let (dx, dy) = ((c as f32 - 128.0) / 500.0, (r as f32 - 128.0) / 500.0);
+                let z = z0 / (1.0 - a * dx - b * dy);
+                t.data[cell] = dx * z;
+                t.data[GRID_CELLS + cell] = dy * z;
+                t.data[2 * GRID_CELLS + cell] = z;
+                t.data[3 * GRID_CELLS + cell] = 1.0;
+                t.valid[cell] = 1;
+            }
+        }
+        t
+    }
+
+    fn expected(a: f32, b: f32) -> [f32; 3] {
+        // Plane normal (a, b, -1), oriented toward the camera (negative z).
+        let n = (a * a + b * b + 1.0).sqrt();
+        [a / n, b / n, -1.0 / n]
+    }
+
+    #[test]
+    fn tilted_plane_normals_match_both_estimators() {
+        let (a, b) = (0.3, -0.2);
+        let t = plane_tensor(0.6, a, b);
+        let e = expected(a, b);
+        let mut map = NormalMap::new();
+        map.compute(&t, 0.02);
+        for &(r, c) in &[(128usize, 128usize), (40, 200), (250, 3)] {
+            let n = map.get(r * GRID + c).unwrap();
+            let m = normal_at(&t, r, c, 0.02).unwrap();
+            for k in 0..3 {
+                assert!((n[k] - e[k]).abs() < 1e-3, "map {n:?} vs {e:?}");
+                assert!((m[k] - e[k]).abs() < 1e-3, "exact {m:?} vs {e:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn eigenvector_of_diagonal_and_degenerate() {
+        let n = smallest_eigenvector([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.5]]).unwrap();
+        assert!((n[2].abs() - 1.0).abs() < 1e-12);
+        assert!(smallest_eigenvector([[0.0; 3]; 3]).is_none());
+    }
+}

@@ -1,0 +1,150 @@
+//! Inference stage: tensor in, affordance map out.
+//!
+//! The producer is chosen by `infer.scorer`:
+//! - `centroid` — the thesis' Centroid baseline: a single peak (1.0) at the target cell
+//!   nearest the target mask's centroid; the cluster stage's argmax picks it;
+//! - `seal` — the DexNet-3.0-style analytic seal quality S_deform at every target cell
+//!   ([`seal`]), with normals from [`dynamo_crop::normals::NormalMap`];
+//! - `model` — a learned ONNX model (tract); not part of this build yet, so selecting it fails
+//!   at start-up with a message saying so rather than running something else.
+//!
+//! All producers share one interface ([`Scorer::score`]) so tools (`dynamo score`, the
+//! benchmarks, the simulator) run exactly the code the pipeline runs.
+
+pub mod seal;
+
+use dynamo_crop::normals::NormalMap;
+use dynamo_pipeline::frames::{
+    AffordanceMaps, CropTensor, FrameHeader, RejectReason, GRID, GRID_CELLS,
+};
+use dynamo_pipeline::runtime::Stage;
+use dynamo_pipeline::PipelineError;
+use dynamo_rt_config::{InferConfig, Scorer as ScorerKind};
+use seal::SealParams;
+
+/// Wire code of each scorer in [`AffordanceMaps::scorer`].
+pub fn scorer_code(kind: ScorerKind) -> u32 {
+    match kind {
+        ScorerKind::Centroid => 0,
+        ScorerKind::Seal => 1,
+        ScorerKind::Model => 2,
+    }
+}
+
+/// The target cell nearest the target mask's centroid (in grid coordinates).
+pub fn centroid_cell(t: &CropTensor) -> Option<usize> {
+    let mask = &t.data[3 * GRID_CELLS..4 * GRID_CELLS];
+    let (mut n, mut sr, mut sc) = (0usize, 0f64, 0f64);
+    for (cell, &m) in mask.iter().enumerate() {
+        if m > 0.5 {
+            n += 1;
+            sr += (cell / GRID) as f64;
+            sc += (cell % GRID) as f64;
+        }
+    }
+    if n == 0 {
+        return None;
+    }
+    let (cr, cc) = (sr / n as f64, sc / n as f64);
+    let mut best: Option<(f64, usize)> = None;
+    for (cell, &m) in mask.iter().enumerate() {
+        if m > 0.5 && t.valid[cell] != 0 {
+            let (r, c) = ((cell / GRID) as f64, (cell % GRID) as f64);
+            let d = (r - cr).powi(2) + (c - cc).powi(2);
+            if best.is_none_or(|(bd, _)| d < bd) {
+                best = Some((d, cell));
+            }
+        }
+    }
+    best.map(|(_, c)| c)
+}
+
+/// An affordance producer with its preallocated state.
+pub struct Scorer {
+    kind: ScorerKind,
+    params: SealParams,
+    normal_radius_m: f32,
+    normals: NormalMap,
+}
+
+impl Scorer {
+    /// Build the configured scorer; fails (at start-up) for an unavailable backend.
+    pub fn new(cfg: &InferConfig) -> Result<Self, PipelineError> {
+        if cfg.scorer == ScorerKind::Model {
+            return Err(PipelineError::Startup(format!(
+                "infer.scorer = \"model\" (model_path = {:?}): this build has no ONNX backend yet; \
+                 use scorer = \"seal\" or \"centroid\"",
+                cfg.model_path
+            )));
+        }
+        Ok(Self {
+            kind: cfg.scorer,
+            params: SealParams::from_config(cfg),
+            normal_radius_m: cfg.normal_radius_m as f32,
+            normals: NormalMap::new(),
+        })
+    }
+
+    /// Which producer this is.
+    pub fn kind(&self) -> ScorerKind {
+        self.kind
+    }
+
+    /// Seal-model parameters.
+    pub fn seal_params(&self) -> &SealParams {
+        &self.params
+    }
+
+    /// Write the affordance map (and map count) for one tensor.
+    pub fn score(&mut self, t: &CropTensor, out: &mut AffordanceMaps) -> Result<(), RejectReason> {
+        out.scorer = scorer_code(self.kind);
+        out.map_count = 1;
+        let map = &mut out.maps[..GRID_CELLS];
+        match self.kind {
+            ScorerKind::Centroid => {
+                map.fill(0.0);
+                let cell = centroid_cell(t).ok_or(RejectReason::NoValidDepth)?;
+                map[cell] = 1.0;
+            }
+            ScorerKind::Seal => {
+                self.normals.compute(t, self.normal_radius_m);
+                seal::seal_map(t, &self.normals, &self.params, map);
+            }
+            ScorerKind::Model => return Err(RejectReason::InferenceFailed),
+        }
+        Ok(())
+    }
+}
+
+/// The inference stage.
+pub struct InferStage {
+    scorer: Scorer,
+}
+
+impl InferStage {
+    /// Build (and validate) the scorer at start-up.
+    pub fn new(cfg: &InferConfig) -> Result<Self, PipelineError> {
+        Ok(Self {
+            scorer: Scorer::new(cfg)?,
+        })
+    }
+}
+
+impl Stage for InferStage {
+    type Input = CropTensor;
+    type Output = AffordanceMaps;
+
+    fn process(
+        &mut self,
+        _h: &FrameHeader,
+        input: &CropTensor,
+        out: &mut AffordanceMaps,
+    ) -> Result<(), RejectReason> {
+        self.scorer.score(input, out)
+    }
+
+    fn reject(&mut self, _h: &FrameHeader, _r: RejectReason, out: &mut AffordanceMaps) {
+        out.map_count = 1;
+        out.scorer = scorer_code(self.scorer.kind);
+    }
+}

@@ -1,0 +1,86 @@
+//! Reach stage: can the UR arm put the suction cup on the grasp point, along the approach,
+//! from where it is now?
+//!
+//! [`planner`] reads top to bottom as the algorithm: for each candidate in rank order, grasp
+//! pose from p and v, IK for pre-grasp and grasp, joint limits, straight approach on one IK
+//! branch, bin collision, jerk-limited trajectory; the first candidate that passes is the
+//! decision. [`kinematics`] holds FK and the closed-form IK, [`collision`] the capsule checks.
+
+pub mod collision;
+pub mod kinematics;
+pub mod planner;
+
+use dynamo_pipeline::frames::{
+    DecisionStatus, FrameHeader, GraspCandidates, GraspDecision, RejectReason, RobotState,
+};
+use dynamo_pipeline::runtime::{Stage, StageEnv};
+use dynamo_pipeline::transport::EdgeSubscriber;
+use dynamo_pipeline::PipelineError;
+use dynamo_rt_config::Config;
+use planner::{ArmState, ReachPlanner};
+
+/// The reach stage: candidates in, decision out.
+pub struct ReachStage {
+    planner: ReachPlanner,
+    state: ArmState,
+    robot_state: Option<EdgeSubscriber<RobotState>>,
+}
+
+impl ReachStage {
+    /// Build the planner; open the robot-state input when configured.
+    pub fn new(env: &StageEnv, cfg: &Config) -> Result<Self, PipelineError> {
+        let robot_state = if cfg.robot.state_from_service {
+            Some(env.transport.subscriber::<RobotState>(env.node)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            planner: ReachPlanner::new(cfg),
+            state: ArmState::at_rest(cfg.robot.home_pose_rad),
+            robot_state,
+        })
+    }
+
+    /// Outcome counts per candidate tried.
+    pub fn counts(&self) -> planner::ReachCounts {
+        self.planner.counts
+    }
+}
+
+impl Stage for ReachStage {
+    type Input = GraspCandidates;
+    type Output = GraspDecision;
+
+    fn poll_side_inputs(&mut self) {
+        if let Some(sub) = &self.robot_state {
+            if let Ok(Some(s)) = sub.latest() {
+                let st = s.payload();
+                if st.is_valid() {
+                    self.state = ArmState {
+                        q: st.positions_rad,
+                        dq: st.velocities_rad_s,
+                        ddq: st.accelerations_rad_s2,
+                    };
+                }
+            }
+        }
+    }
+
+    fn process(
+        &mut self,
+        _h: &FrameHeader,
+        input: &GraspCandidates,
+        out: &mut GraspDecision,
+    ) -> Result<(), RejectReason> {
+        self.poll_side_inputs();
+        self.planner
+            .plan(input.used(), &input.joint_positions_rad, &self.state, out);
+        Ok(())
+    }
+
+    fn reject(&mut self, _h: &FrameHeader, reason: RejectReason, out: &mut GraspDecision) {
+        *out = GraspDecision::default();
+        out.status = DecisionStatus::Rejected as u32;
+        out.reason = reason.code();
+    }
+}

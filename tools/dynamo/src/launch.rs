@@ -1,0 +1,184 @@
+//! Starting stages: all five as pinned threads in one process (`dynamo run`), or one stage as
+//! its own process (`dynamo stage NAME`). Both talk over the same iceoryx2 services.
+
+use crate::report::{DecisionTally, RunReport};
+use anyhow::{anyhow, Context, Result};
+use dynamo_capture::recording::MetaOverrides;
+use dynamo_capture::{ReplaySource, SyntheticSource};
+use dynamo_cluster::ClusterStage;
+use dynamo_crop::CropStage;
+use dynamo_infer::InferStage;
+use dynamo_pipeline::frames::{GraspDecision, StageId};
+use dynamo_pipeline::runtime::{run_source, run_stage, StageOutcome, StageSettings, STOP_POLL};
+use dynamo_pipeline::transport::Transport;
+use dynamo_reach::ReachStage;
+use dynamo_rt_config::{CameraSource, Config};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{channel, Sender};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How long `--frames N` waits for the last decision after the last frame was sent.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// SIGINT and SIGTERM set this flag (installed before any stage starts).
+pub fn install_signal_flag() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing signal handler")?;
+    }
+    Ok(stop)
+}
+
+fn settings(cfg: &Config, id: StageId) -> StageSettings {
+    StageSettings {
+        id,
+        cfg: cfg
+            .stages
+            .get(id.name())
+            .expect("every stage has settings")
+            .clone(),
+        require_rt: cfg.pipeline.require_rt,
+        end_to_end_budget_us: cfg.pipeline.end_to_end_budget_us,
+    }
+}
+
+/// Run one stage on the calling thread until `stop` (or, for capture, `max_frames`).
+pub fn run_one_stage(
+    cfg: &Config,
+    transport: &Transport,
+    id: StageId,
+    max_frames: u64,
+    stop: &AtomicBool,
+    ready: Option<Sender<StageId>>,
+) -> Result<StageOutcome> {
+    let s = settings(cfg, id);
+    let outcome = match id {
+        StageId::Capture => match cfg.camera.source {
+            CameraSource::Synthetic => run_source(transport, &s, cfg.pipeline.camera_rate_hz, max_frames, stop, ready, |_| {
+                Ok(SyntheticSource::new(cfg))
+            }),
+            CameraSource::Replay => run_source(transport, &s, cfg.pipeline.camera_rate_hz, max_frames, stop, ready, |_| {
+                ReplaySource::open(
+                    std::path::Path::new(&cfg.camera.replay_dir),
+                    MetaOverrides::default(),
+                    cfg.camera.replay_loop,
+                )
+            }),
+            CameraSource::External => {
+                return Err(anyhow!(
+                    "camera.source = \"external\": frames come from an external driver; there is no capture stage to run"
+                ))
+            }
+        },
+        StageId::Crop => run_stage(transport, &s, stop, ready, |_| Ok(CropStage::new(cfg.crop.clone()))),
+        StageId::Infer => run_stage(transport, &s, stop, ready, |_| InferStage::new(&cfg.infer)),
+        StageId::Cluster => run_stage(transport, &s, stop, ready, |env| ClusterStage::new(env, &cfg.cluster, &cfg.infer)),
+        StageId::Reach => run_stage(transport, &s, stop, ready, |env| ReachStage::new(env, cfg)),
+    };
+    outcome.map_err(|e| anyhow!("stage {}: {e}", id.name()))
+}
+
+/// `dynamo run`: every stage as a thread of this process; returns the run's report.
+pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Result<RunReport> {
+    if cfg.pipeline.mlockall {
+        if let Err(e) = dynamo_pipeline::rt::lock_all_memory() {
+            if cfg.pipeline.require_rt {
+                return Err(anyhow!(e));
+            }
+            eprintln!("warning: {e}");
+        }
+    }
+    let transport = Transport::from_config(cfg)?;
+    let cfg = Arc::new(cfg.clone());
+    // Downstream first, so nothing upstream publishes before its subscribers exist.
+    let mut order = vec![
+        StageId::Reach,
+        StageId::Cluster,
+        StageId::Infer,
+        StageId::Crop,
+    ];
+    if cfg.camera.source != CameraSource::External {
+        order.push(StageId::Capture);
+    }
+    // The decision monitor subscribes before any frame is produced.
+    let node = transport.node(&format!("dynamo_run_{}", std::process::id()))?;
+    let decisions = transport.subscriber::<GraspDecision>(&node)?;
+    let stage_stop = Arc::new(AtomicBool::new(false));
+    let mut handles = Vec::new();
+    let started = Instant::now();
+    for id in order {
+        let (tx, rx) = channel();
+        let (cfg, transport, thread_stop) =
+            (Arc::clone(&cfg), transport.clone(), Arc::clone(&stage_stop));
+        let h = std::thread::Builder::new()
+            .name(format!("dynamo-{}", id.name()))
+            .spawn(move || run_one_stage(&cfg, &transport, id, max_frames, &thread_stop, Some(tx)))
+            .context("spawning a stage thread")?;
+        // Wait until its ports exist (or it failed at start-up).
+        loop {
+            match rx.recv_timeout(STOP_POLL) {
+                Ok(_) => break,
+                Err(_) if h.is_finished() => {
+                    stage_stop.store(true, Ordering::Relaxed);
+                    let err = h
+                        .join()
+                        .map_err(|_| anyhow!("stage {} panicked", id.name()))?
+                        .err();
+                    for (_, other) in handles {
+                        let _ = std::thread::JoinHandle::join(other);
+                    }
+                    return Err(err.unwrap_or_else(|| {
+                        anyhow!("stage {} stopped during start-up", id.name())
+                    }));
+                }
+                Err(_) if stop.load(Ordering::Relaxed) => break,
+                Err(_) => {}
+            }
+        }
+        handles.push((id, h));
+    }
+    let startup_s = started.elapsed().as_secs_f64();
+    let mut tally = DecisionTally::default();
+    let capture_idx = handles.iter().position(|(id, _)| *id == StageId::Capture);
+    let mut capture_done_at: Option<Instant> = None;
+    while !stop.load(Ordering::Relaxed) {
+        decisions.wait(STOP_POLL);
+        while let Some(s) = decisions.next()? {
+            tally.observe(s.user_header(), s.payload());
+        }
+        if let Some(i) = capture_idx {
+            if handles[i].1.is_finished() {
+                let done = *capture_done_at.get_or_insert_with(Instant::now);
+                let last = max_frames.saturating_sub(1);
+                let all_in = max_frames > 0 && tally.last_sequence == Some(last);
+                if all_in || done.elapsed() > DRAIN_TIMEOUT {
+                    break;
+                }
+            }
+        }
+        if handles
+            .iter()
+            .any(|(id, h)| *id != StageId::Capture && h.is_finished())
+        {
+            break; // a stage failed: stop the rest and report
+        }
+    }
+    stage_stop.store(true, Ordering::Relaxed);
+    // Collect the last decisions that were already in flight.
+    while let Some(s) = decisions.next()? {
+        tally.observe(s.user_header(), s.payload());
+    }
+    tally.monitor_drops = decisions.drops();
+    let mut outcomes = Vec::new();
+    let mut errors = Vec::new();
+    for (id, h) in handles {
+        match h.join() {
+            Ok(Ok(o)) => outcomes.push(o),
+            Ok(Err(e)) => errors.push(e.to_string()),
+            Err(_) => errors.push(format!("stage {} panicked", id.name())),
+        }
+    }
+    outcomes.sort_by_key(|o| StageId::from_name(o.report.name).map(|s| s as usize));
+    Ok(RunReport::new(&cfg, outcomes, tally, errors, startup_s))
+}

@@ -1,0 +1,280 @@
+//! `dynamo`: run the grasp-decision pipeline, one of its stages, its benchmarks and tools.
+
+mod launch;
+mod report;
+mod tools;
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use dynamo_pipeline::frames::StageId;
+use dynamo_rt_config::{Config, ConfigError};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Exit status for a configuration error (nothing was started).
+const EXIT_CONFIG: u8 = 2;
+
+#[derive(Parser)]
+#[command(
+    name = "dynamo",
+    version,
+    about = "DYNAMO-GRASP real-time grasp-decision pipeline"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Where the configuration comes from: built-in defaults, a TOML file, and `--set` overrides.
+#[derive(Args, Clone, Default)]
+pub struct ConfigArgs {
+    /// TOML configuration file (default: the built-in defaults).
+    #[arg(long, short = 'c')]
+    config: Option<PathBuf>,
+    /// Override one key, e.g. `--set infer.scorer=\"centroid\"` or `--set pipeline.camera_rate_hz=60`
+    /// (value in TOML syntax; bare words are taken as strings).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run all five stages as pinned threads in this process and print the latency table.
+    Run {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Stop after this many camera frames (0 = until SIGINT/SIGTERM).
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
+        /// Print the report as one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run one stage as its own process (capture, crop, infer, cluster, reach).
+    Stage {
+        /// Stage name.
+        name: String,
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// For capture: stop after this many frames (0 = until a signal).
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
+        /// Print the stage's report as JSON on stdout at exit.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Configuration: print the effective one, or check a file.
+    Config {
+        #[command(subcommand)]
+        action: ConfigAction,
+    },
+    /// Benchmarks (ratios measured in one run).
+    Bench {
+        #[command(subcommand)]
+        what: tools::BenchWhat,
+    },
+    /// All IK solutions for a flange pose in the base frame (rotation vector, radians).
+    Ik {
+        /// x y z rx ry rz (metres, radians).
+        #[arg(long, num_args = 6, allow_negative_numbers = true, required = true)]
+        pose: Vec<f64>,
+        /// Robot model.
+        #[arg(long, default_value = "ur16e")]
+        robot: String,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Flange pose for a joint vector (radians).
+    Fk {
+        /// q1 .. q6, radians.
+        #[arg(num_args = 6, allow_negative_numbers = true, required = true)]
+        q: Vec<f64>,
+        /// Robot model.
+        #[arg(long, default_value = "ur16e")]
+        robot: String,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the 4x256x256 tensor (float32 .npy) of one recorded frame.
+    Crop(tools::CropArgs),
+    /// Write a synthetic frame in the replay format plus a PNG preview.
+    Scene(tools::SceneArgs),
+    /// Grasp candidates for a 256x256 affordance map and mask.
+    Cluster(tools::ClusterArgs),
+    /// The chosen grasp of an analytic scorer on a recorded frame.
+    Score(tools::ScoreArgs),
+}
+
+#[derive(Subcommand)]
+enum ConfigAction {
+    /// Print the effective configuration as TOML.
+    Print {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+    /// Validate a configuration file.
+    Check {
+        /// The file.
+        file: PathBuf,
+    },
+}
+
+/// Apply one `key=value` override to a TOML document.
+fn apply_set(doc: &mut toml::Table, set: &str) -> Result<(), ConfigError> {
+    let (key, value) = set.split_once('=').ok_or_else(|| ConfigError::Invalid {
+        key: set.to_string(),
+        value: String::new(),
+        why: "--set needs KEY=VALUE".into(),
+    })?;
+    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|t| t.get("v").cloned())
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut table = doc;
+    for p in &parts[..parts.len() - 1] {
+        table = table
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| ConfigError::Invalid {
+                key: key.to_string(),
+                value: value.to_string(),
+                why: format!("{p} is not a table"),
+            })?;
+    }
+    table.insert(parts[parts.len() - 1].to_string(), parsed);
+    Ok(())
+}
+
+/// Load defaults / file, apply overrides, validate.
+pub fn load_config(args: &ConfigArgs) -> Result<Config, ConfigError> {
+    let (text, origin) = match &args.config {
+        Some(p) => (
+            std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
+                path: p.display().to_string(),
+                source,
+            })?,
+            p.display().to_string(),
+        ),
+        None => (String::new(), "built-in defaults".to_string()),
+    };
+    let mut doc: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        path: origin.clone(),
+        message: e.to_string().trim_end().to_string(),
+    })?;
+    for s in &args.sets {
+        apply_set(&mut doc, s)?;
+    }
+    let cfg = Config::from_toml_str(&toml::to_string(&doc).expect("table serialises"), &origin)?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn config_or_exit(args: &ConfigArgs) -> Result<Config, ExitCode> {
+    load_config(args).map_err(|e| {
+        eprintln!("error: invalid configuration: {e}");
+        ExitCode::from(EXIT_CONFIG)
+    })
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Run {
+            config,
+            frames,
+            json,
+        } => {
+            let cfg = match config_or_exit(&config) {
+                Ok(c) => c,
+                Err(code) => return Ok(code),
+            };
+            let stop = launch::install_signal_flag()?;
+            let report = launch::run_pipeline(&cfg, frames, stop)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", report.table());
+            }
+            Ok(if report.errors.is_empty() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
+        }
+        Command::Stage {
+            name,
+            config,
+            frames,
+            json,
+        } => {
+            let Some(id) = StageId::from_name(&name) else {
+                eprintln!("error: unknown stage {name:?} (capture, crop, infer, cluster, reach)");
+                return Ok(ExitCode::from(EXIT_CONFIG));
+            };
+            let cfg = match config_or_exit(&config) {
+                Ok(c) => c,
+                Err(code) => return Ok(code),
+            };
+            let stop = launch::install_signal_flag()?;
+            let transport = dynamo_pipeline::transport::Transport::from_config(&cfg)?;
+            let outcome = launch::run_one_stage(&cfg, &transport, id, frames, &stop, None)?;
+            let report = report::RunReport::new(
+                &cfg,
+                vec![outcome],
+                report::DecisionTally::default(),
+                vec![],
+                0.0,
+            );
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report.stages)?);
+            } else {
+                eprint!("{}", report.table());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Config { action } => match action {
+            ConfigAction::Print { config } => {
+                let cfg = match config_or_exit(&config) {
+                    Ok(c) => c,
+                    Err(code) => return Ok(code),
+                };
+                print!("{}", cfg.to_toml());
+                Ok(ExitCode::SUCCESS)
+            }
+            ConfigAction::Check { file } => {
+                let args = ConfigArgs {
+                    config: Some(file.clone()),
+                    sets: vec![],
+                };
+                match config_or_exit(&args) {
+                    Ok(_) => {
+                        println!("{}: ok", file.display());
+                        Ok(ExitCode::SUCCESS)
+                    }
+                    Err(code) => Ok(code),
+                }
+            }
+        },
+        Command::Bench { what } => tools::bench(what),
+        Command::Ik { pose, robot, json } => tools::ik(&pose, &robot, json),
+        Command::Fk { q, robot, json } => tools::fk(&q, &robot, json),
+        Command::Crop(a) => tools::crop(a),
+        Command::Scene(a) => tools::scene(a),
+        Command::Cluster(a) => tools::cluster(a),
+        Command::Score(a) => tools::score(a),
+    }
+}

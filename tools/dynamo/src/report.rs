@@ -1,0 +1,267 @@
+//! The run report: per-stage and end-to-end latency table, decisions and frame accounting,
+//! as a terminal table or one JSON object.
+
+use dynamo_pipeline::frames::{DecisionStatus, FrameHeader, GraspDecision, RejectReason};
+use dynamo_pipeline::latency::LatencySummary;
+use dynamo_pipeline::runtime::StageOutcome;
+use dynamo_rt_config::Config;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// What the decision consumer saw.
+#[derive(Debug, Default, Clone)]
+pub struct DecisionTally {
+    /// Decisions received.
+    pub decisions: u64,
+    /// Per status.
+    pub by_status: BTreeMap<&'static str, u64>,
+    /// Rejected frames per reason.
+    pub by_reason: BTreeMap<&'static str, u64>,
+    /// Highest sequence seen.
+    pub last_sequence: Option<u64>,
+    /// Frames lost upstream as reported by the newest decision.
+    pub lost_upstream: u64,
+    /// Decisions lost on the decision edge itself.
+    pub monitor_drops: u64,
+    /// Decisions with a trajectory: sum of durations (for the mean).
+    pub trajectory_s_sum: f64,
+}
+
+impl DecisionTally {
+    /// Count one decision.
+    pub fn observe(&mut self, h: &FrameHeader, d: &GraspDecision) {
+        self.decisions += 1;
+        let status = DecisionStatus::from_code(d.status).map_or("invalid_status", |s| s.name());
+        *self.by_status.entry(status).or_default() += 1;
+        if d.status == DecisionStatus::Rejected as u32 {
+            let r = RejectReason::from_code(d.reason).map_or("unknown", |r| r.name());
+            *self.by_reason.entry(r).or_default() += 1;
+        }
+        if d.status == DecisionStatus::Grasp as u32 {
+            self.trajectory_s_sum += d.trajectory_duration_s;
+        }
+        if self.last_sequence.is_none_or(|s| h.sequence >= s) {
+            self.last_sequence = Some(h.sequence);
+            self.lost_upstream = h.frames_lost_upstream;
+        }
+    }
+}
+
+/// One stage's row.
+#[derive(Debug, Serialize)]
+pub struct StageRow {
+    /// Stage name.
+    pub name: &'static str,
+    /// Processing time.
+    pub processing: LatencySummary,
+    /// Queueing delay (upstream publish to stage start).
+    pub queueing: LatencySummary,
+    /// Budget, us.
+    pub budget_us: u64,
+    /// Frames over budget.
+    pub misses: u64,
+    /// Frames lost on the stage's input edge.
+    pub drops: u64,
+    /// Frames published.
+    pub published: u64,
+    /// Frames first rejected here.
+    pub rejected: u64,
+    /// Thread CPU time, ms.
+    pub cpu_ms: f64,
+}
+
+/// End-to-end row.
+#[derive(Debug, Serialize)]
+pub struct EndToEndRow {
+    /// Capture to decision published.
+    pub latency: LatencySummary,
+    /// Budget, us.
+    pub budget_us: u64,
+    /// Frames over budget.
+    pub misses: u64,
+}
+
+/// Frame accounting: every produced frame is decided or counted as dropped.
+#[derive(Debug, Serialize)]
+pub struct Accounting {
+    /// Frames the capture stage published.
+    pub produced: u64,
+    /// Decisions received.
+    pub decided: u64,
+    /// Frames dropped, summed over all edges.
+    pub dropped: u64,
+    /// produced - decided - dropped: frames unaccounted for (0 in a healthy run).
+    pub unaccounted: i64,
+}
+
+/// The whole report.
+#[derive(Debug, Serialize)]
+pub struct RunReport {
+    /// Stage rows in frame order.
+    pub stages: Vec<StageRow>,
+    /// End to end.
+    pub end_to_end: Option<EndToEndRow>,
+    /// Decisions per status.
+    pub decisions: BTreeMap<&'static str, u64>,
+    /// Rejected frames per reason.
+    pub rejects: BTreeMap<&'static str, u64>,
+    /// Frame accounting.
+    pub frames: Accounting,
+    /// Mean trajectory duration of grasp decisions, s.
+    pub mean_trajectory_s: f64,
+    /// Start-up time (threads, ports, rendering ahead), s.
+    pub startup_s: f64,
+    /// Warnings (RT privileges).
+    pub warnings: Vec<String>,
+    /// Stage errors.
+    pub errors: Vec<String>,
+    /// Service prefix used.
+    pub prefix: String,
+}
+
+impl RunReport {
+    /// Assemble from the stage outcomes and the decision tally.
+    pub fn new(
+        cfg: &Config,
+        outcomes: Vec<StageOutcome>,
+        tally: DecisionTally,
+        errors: Vec<String>,
+        startup_s: f64,
+    ) -> Self {
+        let mut warnings = Vec::new();
+        let mut e2e = None;
+        let mut stages = Vec::new();
+        let mut produced = 0;
+        let mut dropped = tally.monitor_drops;
+        for o in &outcomes {
+            let r = &o.report;
+            warnings.extend(r.warnings.iter().cloned());
+            if r.name == "capture" {
+                produced = r.published;
+            }
+            dropped += r.drops + r.loan_failures;
+            stages.push(StageRow {
+                name: r.name,
+                processing: r.processing.summary(),
+                queueing: r.queueing.summary(),
+                budget_us: r.budget_us,
+                misses: r.misses,
+                drops: r.drops,
+                published: r.published,
+                rejected: r.rejected,
+                cpu_ms: r.cpu_time_ns as f64 / 1e6,
+            });
+            if let Some(e) = &o.end_to_end {
+                e2e = Some(EndToEndRow {
+                    latency: e.latency.summary(),
+                    budget_us: e.budget_us,
+                    misses: e.misses,
+                });
+            }
+        }
+        let grasps = tally.by_status.get("grasp").copied().unwrap_or(0);
+        Self {
+            stages,
+            end_to_end: e2e,
+            frames: Accounting {
+                produced,
+                decided: tally.decisions,
+                dropped,
+                unaccounted: produced as i64 - tally.decisions as i64 - dropped as i64,
+            },
+            decisions: tally.by_status,
+            rejects: tally.by_reason,
+            mean_trajectory_s: if grasps > 0 {
+                tally.trajectory_s_sum / grasps as f64
+            } else {
+                0.0
+            },
+            startup_s,
+            warnings,
+            errors,
+            prefix: cfg.pipeline.service_prefix(),
+        }
+    }
+
+    /// The table for a terminal.
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        s.push_str(&format!(
+            "{:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>6} {:>9} {:>9}\n",
+            "stage",
+            "count",
+            "p50_us",
+            "p90_us",
+            "p99_us",
+            "p99.9_us",
+            "max_us",
+            "budget",
+            "misses",
+            "drops",
+            "q_p50_us",
+            "q_p99_us"
+        ));
+        let row = |name: &str,
+                   l: &LatencySummary,
+                   budget: u64,
+                   misses: u64,
+                   drops: String,
+                   q: Option<&LatencySummary>| {
+            let (qp50, qp99) = q.map_or(("-".to_string(), "-".to_string()), |q| {
+                (format!("{:.1}", q.p50_us), format!("{:.1}", q.p99_us))
+            });
+            format!(
+                "{:<12} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>7} {:>6} {:>9} {:>9}\n",
+                name, l.count, l.p50_us, l.p90_us, l.p99_us, l.p999_us, l.max_us, budget, misses, drops, qp50, qp99
+            )
+        };
+        for st in &self.stages {
+            s.push_str(&row(
+                st.name,
+                &st.processing,
+                st.budget_us,
+                st.misses,
+                st.drops.to_string(),
+                Some(&st.queueing),
+            ));
+        }
+        if let Some(e) = &self.end_to_end {
+            s.push_str(&row(
+                "end_to_end",
+                &e.latency,
+                e.budget_us,
+                e.misses,
+                "-".into(),
+                None,
+            ));
+        }
+        let f = &self.frames;
+        s.push_str(&format!(
+            "frames: produced {} decided {} dropped {} unaccounted {}\n",
+            f.produced, f.decided, f.dropped, f.unaccounted
+        ));
+        let list = |m: &BTreeMap<&str, u64>| {
+            m.iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        s.push_str(&format!("decisions: {}\n", list(&self.decisions)));
+        if !self.rejects.is_empty() {
+            s.push_str(&format!("rejected frames: {}\n", list(&self.rejects)));
+        }
+        if self.mean_trajectory_s > 0.0 {
+            s.push_str(&format!(
+                "mean trajectory to pre-grasp: {:.3} s\n",
+                self.mean_trajectory_s
+            ));
+        }
+        for w in &self.warnings {
+            s.push_str(&format!("warning: {w}\n"));
+        }
+        for e in &self.errors {
+            s.push_str(&format!("error: {e}\n"));
+        }
+        s
+    }
+}

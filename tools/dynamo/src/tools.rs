@@ -1,0 +1,638 @@
+//! Offline tools: benchmarks, kinematics cross-checks, crop/scene/cluster/score on files.
+
+use crate::{load_config, ConfigArgs};
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Subcommand};
+use dynamo_capture::recording::{
+    self, write_npy_f32, write_npy_i32, DepthData, MetaOverrides, Recording,
+};
+use dynamo_capture::synthetic_frame;
+use dynamo_cluster::{candidates_from_picks, Selector};
+use dynamo_crop::{crop as crop_frame, CountsDepth, CropScratch, ImageView, MetresDepth};
+use dynamo_infer::Scorer;
+use dynamo_pipeline::frames::*;
+use dynamo_reach::kinematics::{pose_from_xyz_rotvec, pose_to_xyz_rotvec, UrKinematics};
+use dynamo_rt_config::{CropMode, Scorer as ScorerKind, UrModel};
+use serde_json::json;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// What `dynamo bench` measures.
+#[derive(Subcommand)]
+pub enum BenchWhat {
+    /// One hop through iceoryx2 (WaitSet and busy-poll) vs a copying crossbeam channel.
+    Transport {
+        /// Messages per configuration.
+        #[arg(long, default_value_t = 2000)]
+        iterations: usize,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The crop stage against the memory-bandwidth floor.
+    Crop {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Frames timed.
+        #[arg(long, default_value_t = 300)]
+        iterations: usize,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The cluster stage, the seal map, and grid vs brute-force DBSCAN.
+    Cluster {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Maps timed.
+        #[arg(long, default_value_t = 200)]
+        iterations: usize,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// IK per call and the reach stage per frame.
+    Reach {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Frames timed.
+        #[arg(long, default_value_t = 300)]
+        iterations: usize,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn cfg_or_bail(args: &ConfigArgs) -> Result<dynamo_rt_config::Config> {
+    load_config(args).map_err(|e| anyhow!("invalid configuration: {e}"))
+}
+
+/// `dynamo bench ...`
+pub fn bench(what: BenchWhat) -> Result<ExitCode> {
+    let (text, json_text) = match what {
+        BenchWhat::Transport { iterations, json } => {
+            let b = dynamo_bench::transport::run(iterations);
+            (
+                b.table(),
+                json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
+            )
+        }
+        BenchWhat::Crop {
+            config,
+            iterations,
+            json,
+        } => {
+            let b = dynamo_bench::stages::crop_bench(&cfg_or_bail(&config)?, iterations);
+            (
+                b.table(),
+                json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
+            )
+        }
+        BenchWhat::Cluster {
+            config,
+            iterations,
+            json,
+        } => {
+            let b = dynamo_bench::stages::cluster_bench(&cfg_or_bail(&config)?, iterations);
+            (
+                b.table(),
+                json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
+            )
+        }
+        BenchWhat::Reach {
+            config,
+            iterations,
+            json,
+        } => {
+            let b = dynamo_bench::stages::reach_bench(&cfg_or_bail(&config)?, iterations);
+            (
+                b.table(),
+                json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
+            )
+        }
+    };
+    match json_text {
+        Some(j) => println!("{j}"),
+        None => print!("{text}"),
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn model(name: &str) -> Result<UrModel> {
+    UrModel::from_name(name)
+        .ok_or_else(|| anyhow!("unknown robot {name:?} (ur3e, ur5e, ur10e, ur16e, ur20, ur30)"))
+}
+
+/// `dynamo ik`
+pub fn ik(pose: &[f64], robot: &str, json: bool) -> Result<ExitCode> {
+    if let Some(bad) = pose.iter().find(|v| !v.is_finite()) {
+        bail!("--pose value {bad} is not finite");
+    }
+    let kin = UrKinematics::new(model(robot)?.dh());
+    let p = pose_from_xyz_rotvec([pose[0], pose[1], pose[2]], [pose[3], pose[4], pose[5]]);
+    let (solutions, failure, singular) = match kin.ik(&p, 0.0) {
+        Ok(s) => (s.as_slice().to_vec(), None, s.wrist_singular),
+        Err(e) => (vec![], Some(format!("{e:?}")), false),
+    };
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "robot": robot, "pose": pose, "solutions": solutions,
+                "failure": failure, "wrist_singular": singular,
+            }))?
+        );
+    } else {
+        if let Some(f) = &failure {
+            println!("no solution: {f}");
+        }
+        for s in &solutions {
+            println!(
+                "{}",
+                s.iter()
+                    .map(|v| format!("{v:+.6}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dynamo fk`
+pub fn fk(q: &[f64], robot: &str, json: bool) -> Result<ExitCode> {
+    if let Some(bad) = q.iter().find(|v| !v.is_finite()) {
+        bail!("joint value {bad} is not finite");
+    }
+    let kin = UrKinematics::new(model(robot)?.dh());
+    let qa: [f64; 6] = q.try_into().expect("clap gives 6 values");
+    let (xyz, rv) = pose_to_xyz_rotvec(&kin.fk(&qa));
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &json!({"robot": robot, "q": q, "xyz_m": xyz, "rotvec_rad": rv})
+            )?
+        );
+    } else {
+        println!(
+            "xyz_m {:.6} {:.6} {:.6} rotvec_rad {:.6} {:.6} {:.6}",
+            xyz[0], xyz[1], xyz[2], rv[0], rv[1], rv[2]
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Meta flags for recordings without (or overriding) meta files.
+#[derive(Args, Clone, Default)]
+pub struct MetaArgs {
+    /// Camera preset for meta-less directories: `dynamo-grasp` (fx = fy = 914.0148,
+    /// principal point (230, 213), target from json_data_*.json).
+    #[arg(long)]
+    preset: Option<String>,
+    /// Focal length x, pixels.
+    #[arg(long)]
+    fx: Option<f32>,
+    /// Focal length y, pixels (default: fx).
+    #[arg(long)]
+    fy: Option<f32>,
+    /// Principal point x, pixels.
+    #[arg(long)]
+    cx: Option<f32>,
+    /// Principal point y, pixels.
+    #[arg(long)]
+    cy: Option<f32>,
+    /// Target instance id.
+    #[arg(long)]
+    target: Option<u32>,
+    /// Frame index within the directory.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+}
+
+impl MetaArgs {
+    fn overrides(&self) -> Result<MetaOverrides> {
+        let mut o = match self.preset.as_deref() {
+            None => MetaOverrides::default(),
+            Some("dynamo-grasp") => MetaOverrides::dynamo_grasp(),
+            Some(other) => bail!("unknown --preset {other:?} (known: dynamo-grasp)"),
+        };
+        if self.fx.is_some() {
+            o.fx = self.fx;
+        }
+        if self.fy.is_some() {
+            o.fy = self.fy;
+        } else if self.fx.is_some() {
+            o.fy = self.fx;
+        }
+        if self.cx.is_some() {
+            o.cx = self.cx;
+        }
+        if self.cy.is_some() {
+            o.cy = self.cy;
+        }
+        if self.target.is_some() {
+            o.target_id = self.target;
+        }
+        Ok(o)
+    }
+}
+
+/// `dynamo crop DIR`
+#[derive(Args)]
+pub struct CropArgs {
+    /// Recording directory.
+    dir: PathBuf,
+    /// Crop mode.
+    #[arg(long, value_parser = ["original", "metric"], default_value = "metric")]
+    mode: String,
+    /// Output .npy (float32, 4x256x256).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    meta: MetaArgs,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+fn load_frame(dir: &std::path::Path, meta: &MetaArgs) -> Result<recording::RecordedFrame> {
+    let rec = Recording::open(dir, meta.overrides()?)?;
+    if meta.frame >= rec.len() {
+        bail!(
+            "--frame {} but {} holds {} frame(s)",
+            meta.frame,
+            dir.display(),
+            rec.len()
+        );
+    }
+    Ok(rec.load(meta.frame)?)
+}
+
+fn with_view<R>(
+    f: &recording::RecordedFrame,
+    run: impl FnOnce(
+        &dyn Fn(
+            &mut CropScratch,
+            &dynamo_rt_config::CropConfig,
+            &mut CropTensor,
+        ) -> Result<(), RejectReason>,
+    ) -> R,
+) -> R {
+    let intr = [f.meta.fx, f.meta.fy, f.meta.cx, f.meta.cy];
+    let (w, h) = (f.meta.width as usize, f.meta.height as usize);
+    match &f.depth {
+        DepthData::Metres(m) => {
+            let view = ImageView {
+                width: w,
+                height: h,
+                intrinsics: intr,
+                depth: MetresDepth(m),
+                mask: &f.mask,
+                target_id: f.meta.target_id,
+            };
+            run(&|s, c, o| crop_frame(&view, c, s, o))
+        }
+        DepthData::Counts(c) => {
+            let view = ImageView {
+                width: w,
+                height: h,
+                intrinsics: intr,
+                depth: CountsDepth {
+                    counts: c,
+                    unit_m: f.meta.depth_unit_m,
+                },
+                mask: &f.mask,
+                target_id: f.meta.target_id,
+            };
+            run(&|s, cfg, o| crop_frame(&view, cfg, s, o))
+        }
+    }
+}
+
+fn validate_meta(f: &recording::RecordedFrame) -> Result<()> {
+    let m = &f.meta;
+    if !(m.fx.is_finite() && m.fx > 0.0) || !(m.fy.is_finite() && m.fy > 0.0) {
+        bail!(
+            "fx = {}, fy = {}: focal lengths must be finite and > 0",
+            m.fx,
+            m.fy
+        );
+    }
+    if !(m.cx >= 0.0 && m.cx <= m.width as f32 && m.cy >= 0.0 && m.cy <= m.height as f32) {
+        bail!(
+            "principal point ({}, {}) is outside the {}x{} image",
+            m.cx,
+            m.cy,
+            m.width,
+            m.height
+        );
+    }
+    let any_valid = (0..f.mask.len()).any(|i| {
+        let d = f.depth_m(i);
+        d.is_finite() && d > 0.0
+    });
+    if !any_valid {
+        bail!("depth has no valid pixel (all zero or NaN)");
+    }
+    Ok(())
+}
+
+/// Crop one recorded frame into a boxed tensor (for `crop` and `score`).
+pub fn crop_recorded(
+    f: &recording::RecordedFrame,
+    cfg: &dynamo_rt_config::CropConfig,
+) -> Result<Box<CropTensor>> {
+    validate_meta(f)?;
+    let mut t = boxed_zeroed::<CropTensor>();
+    let mut scratch = CropScratch::new();
+    with_view(f, |run| run(&mut scratch, cfg, &mut t)).map_err(|r| {
+        anyhow!(
+            "frame rejected: {} (target id {})",
+            r.name(),
+            f.meta.target_id
+        )
+    })?;
+    t.joint_positions_rad = f.meta.joint_positions_rad;
+    Ok(t)
+}
+
+/// `dynamo crop`
+pub fn crop(a: CropArgs) -> Result<ExitCode> {
+    let mut cfg = cfg_or_bail(&a.config)?;
+    cfg.crop.mode = if a.mode == "original" {
+        CropMode::Original
+    } else {
+        CropMode::Metric
+    };
+    let f = load_frame(&a.dir, &a.meta)?;
+    let t = crop_recorded(&f, &cfg.crop)?;
+    write_npy_f32(&a.out, &[4, GRID as u64, GRID as u64], &t.data)?;
+    println!(
+        "wrote {} (4x256x256 float32, mode {}, target {}, {} target cells, window origin ({}, {}) step {} px)",
+        a.out.display(),
+        a.mode,
+        t.target_id,
+        t.target_cells,
+        t.grid_to_pixel.origin_u,
+        t.grid_to_pixel.origin_v,
+        t.grid_to_pixel.step_px
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dynamo scene`
+#[derive(Args)]
+pub struct SceneArgs {
+    /// Scene seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output directory (replay format).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+fn turbo(t: f32) -> [u8; 3] {
+    // A compact blue-green-yellow-red ramp for the depth preview.
+    let t = t.clamp(0.0, 1.0);
+    let r = (255.0 * (1.5 - (4.0 * t - 3.0).abs()).clamp(0.0, 1.0)) as u8;
+    let g = (255.0 * (1.5 - (4.0 * t - 2.0).abs()).clamp(0.0, 1.0)) as u8;
+    let b = (255.0 * (1.5 - (4.0 * t - 1.0).abs()).clamp(0.0, 1.0)) as u8;
+    [r, g, b]
+}
+
+/// `dynamo scene`
+pub fn scene(a: SceneArgs) -> Result<ExitCode> {
+    let cfg = cfg_or_bail(&a.config)?;
+    let sf = synthetic_frame(&cfg, a.seed);
+    let f = &sf.frame;
+    let meta = recording::FrameMeta {
+        width: f.width,
+        height: f.height,
+        fx: f.intrinsics[0],
+        fy: f.intrinsics[1],
+        cx: f.intrinsics[2],
+        cy: f.intrinsics[3],
+        depth_unit_m: f.depth_unit_m,
+        target_id: f.target_id,
+        joint_positions_rad: f.joints_rad,
+        capture_time_ns: 0,
+        depth: String::new(),
+        mask: String::new(),
+    };
+    let meta_path = recording::write_frame(&a.out, 0, &meta, &f.depth, &f.mask)?;
+    // Preview: depth colour map, target outlined in white, other objects in grey.
+    let (w, h) = (f.width as usize, f.height as usize);
+    let valid: Vec<f32> = f
+        .depth
+        .iter()
+        .filter(|&&d| d > 0)
+        .map(|&d| d as f32 * f.depth_unit_m)
+        .collect();
+    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
+    let hi = valid.iter().copied().fold(0.0f32, f32::max);
+    let mut rgb = vec![0u8; w * h * 3];
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            let d = f.depth[i] as f32 * f.depth_unit_m;
+            let mut c = if f.depth[i] == 0 {
+                [0, 0, 0]
+            } else {
+                turbo((d - lo) / (hi - lo).max(1e-6))
+            };
+            let m = f.mask[i];
+            let edge = m != 0
+                && [(0i64, 1i64), (1, 0), (0, -1), (-1, 0)]
+                    .iter()
+                    .any(|(dv, du)| {
+                        let (vv, uu) = (v as i64 + dv, u as i64 + du);
+                        vv < 0
+                            || uu < 0
+                            || vv >= h as i64
+                            || uu >= w as i64
+                            || f.mask[vv as usize * w + uu as usize] != m
+                    });
+            if edge {
+                c = if m as u32 == f.target_id {
+                    [255, 255, 255]
+                } else {
+                    [128, 128, 128]
+                };
+            }
+            rgb[i * 3..i * 3 + 3].copy_from_slice(&c);
+        }
+    }
+    let preview = a.out.join("frame_000000_preview.png");
+    recording::write_png_rgb(&preview, w, h, &rgb)?;
+    let objects: Vec<_> = sf
+        .scene
+        .objects
+        .iter()
+        .map(|o| {
+            json!({"id": o.id, "shape": format!("{:?}", o.shape), "position_m": o.position.to_array(), "mass_kg": o.mass_kg})
+        })
+        .collect();
+    std::fs::write(
+        a.out.join("scene.json"),
+        serde_json::to_string_pretty(
+            &json!({"seed": sf.scene.seed, "target_id": f.target_id, "objects": objects}),
+        )?,
+    )
+    .context("writing scene.json")?;
+    println!(
+        "wrote {} and {} (target id {}, {} objects)",
+        meta_path.display(),
+        preview.display(),
+        f.target_id,
+        sf.scene.objects.len()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dynamo cluster`
+#[derive(Args)]
+pub struct ClusterArgs {
+    /// Affordance map, float32 .npy of shape (256, 256).
+    #[arg(long)]
+    map: PathBuf,
+    /// Target mask .npy (256, 256), non-zero = target.
+    #[arg(long)]
+    mask: PathBuf,
+    /// Write the per-pixel DBSCAN labels (int32; -1 noise, -2 below threshold).
+    #[arg(long)]
+    labels: Option<PathBuf>,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+fn read_grid(path: &std::path::Path, what: &str) -> Result<Vec<f32>> {
+    let (shape, data) = recording::read_npy_f32(path)?;
+    if shape != [GRID as u64, GRID as u64] {
+        bail!(
+            "{what} {}: shape {shape:?}, expected [256, 256]",
+            path.display()
+        );
+    }
+    Ok(data)
+}
+
+/// `dynamo cluster`
+pub fn cluster(a: ClusterArgs) -> Result<ExitCode> {
+    let cfg = cfg_or_bail(&a.config)?;
+    let map = read_grid(&a.map, "--map")?;
+    let mask: Vec<f32> = read_grid(&a.mask, "--mask")?
+        .into_iter()
+        .map(|m| if m != 0.0 { 1.0 } else { 0.0 })
+        .collect();
+    let mut sel = Selector::new(&cfg.cluster);
+    let picks = sel.rank(&map, &mask).to_vec();
+    if let Some(p) = &a.labels {
+        write_npy_i32(p, &[GRID as u64, GRID as u64], sel.labels())?;
+    }
+    let out: Vec<_> = picks
+        .iter()
+        .take(cfg.cluster.max_candidates)
+        .map(|p| json!({"row": p.row, "col": p.col, "pixel": [p.col, p.row], "score": p.score, "cluster_size": p.size}))
+        .collect();
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({"candidates": out}))?
+        );
+    } else {
+        for (i, p) in picks.iter().take(cfg.cluster.max_candidates).enumerate() {
+            println!(
+                "#{i}: row {} col {} score {:.4} size {}",
+                p.row, p.col, p.score, p.size
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dynamo score DIR`
+#[derive(Args)]
+pub struct ScoreArgs {
+    /// Recording directory.
+    dir: PathBuf,
+    /// Analytic scorer.
+    #[arg(long, value_parser = ["centroid", "seal"], default_value = "seal")]
+    method: String,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    meta: MetaArgs,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+/// `dynamo score`
+pub fn score(a: ScoreArgs) -> Result<ExitCode> {
+    let mut cfg = cfg_or_bail(&a.config)?;
+    cfg.infer.scorer = if a.method == "centroid" {
+        ScorerKind::Centroid
+    } else {
+        ScorerKind::Seal
+    };
+    let f = load_frame(&a.dir, &a.meta)?;
+    let t = crop_recorded(&f, &cfg.crop)?;
+    let mut scorer = Scorer::new(&cfg.infer)?;
+    let mut maps = boxed_zeroed::<AffordanceMaps>();
+    scorer
+        .score(&t, &mut maps)
+        .map_err(|r| anyhow!("scoring failed: {}", r.name()))?;
+    let mut sel = Selector::new(&cfg.cluster);
+    let picks = sel.rank(maps.affordance(), t.channel(3)).to_vec();
+    let mut cands = [GraspCandidate::default(); MAX_CANDIDATES];
+    let n = candidates_from_picks(
+        &t,
+        &picks,
+        &cfg.cluster,
+        scorer.seal_params(),
+        cfg.infer.normal_radius_m as f32,
+        &mut cands,
+    );
+    if n == 0 {
+        bail!("no grasp candidate on target {}", f.meta.target_id);
+    }
+    let c = cands[0];
+    let pixel = [c.pixel_u.round() as i64, c.pixel_v.round() as i64];
+    let on_target = {
+        let (u, v) = (pixel[0] as usize, pixel[1] as usize);
+        u < f.meta.width as usize
+            && v < f.meta.height as usize
+            && f.mask[v * f.meta.width as usize + u] as u32 == f.meta.target_id
+    };
+    let depth_at = f.depth_m(pixel[1] as usize * f.meta.width as usize + pixel[0] as usize);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "method": a.method, "target_id": f.meta.target_id, "pixel": pixel,
+                "on_target": on_target, "s_deform": c.seal_score, "score": c.score,
+                "p_m": c.point_m, "v": c.approach, "depth_at_pixel_m": depth_at,
+                "candidates": n,
+            }))?
+        );
+    } else {
+        println!(
+            "{}: pixel ({}, {}) on target {} = {}, S_deform {:.4}, p {:?} m, v {:?}",
+            a.method,
+            pixel[0],
+            pixel[1],
+            f.meta.target_id,
+            on_target,
+            c.seal_score,
+            c.point_m,
+            c.approach
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
