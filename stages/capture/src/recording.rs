@@ -427,30 +427,31 @@ pub fn read_depth(path: &Path) -> Result<(DepthData, usize, usize), RecordingErr
     let (npy, h, w) = read_npy(path)?;
     check_dims(path, w, h)?;
     let descr = npy_type(&npy);
-    let data =
-        match descr.trim_start_matches(['<', '|', '=']) {
-            "u2" => DepthData::Counts(
-                npy.into_vec::<u16>()
-                    .map_err(|e| fmt_err(path, e.to_string()))?,
-            ),
-            "f4" => DepthData::Metres(
-                npy.into_vec::<f32>()
-                    .map_err(|e| fmt_err(path, e.to_string()))?,
-            ),
-            "f8" => DepthData::Metres(
-                npy.into_vec::<f64>()
-                    .map_err(|e| fmt_err(path, e.to_string()))?
-                    .into_iter()
-                    .map(|x| x as f32)
-                    .collect(),
-            ),
-            other => return Err(fmt_err(
+    let data = match descr.trim_start_matches(['<', '|', '=']) {
+        "u2" => DepthData::Counts(
+            npy.into_vec::<u16>()
+                .map_err(|e| fmt_err(path, e.to_string()))?,
+        ),
+        "f4" => DepthData::Metres(
+            npy.into_vec::<f32>()
+                .map_err(|e| fmt_err(path, e.to_string()))?,
+        ),
+        "f8" => DepthData::Metres(
+            npy.into_vec::<f64>()
+                .map_err(|e| fmt_err(path, e.to_string()))?
+                .into_iter()
+                .map(|x| x as f32)
+                .collect(),
+        ),
+        other => {
+            return Err(fmt_err(
                 path,
                 format!(
                     "depth .npy must be uint16 (depth units) or float32/64 (metres), got {other}"
                 ),
-            )),
-        };
+            ))
+        }
+    };
     Ok((data, w, h))
 }
 

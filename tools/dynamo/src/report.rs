@@ -84,14 +84,14 @@ pub struct EndToEndRow {
 /// Frame accounting: every produced frame is decided or counted as dropped.
 #[derive(Debug, Serialize)]
 pub struct Accounting {
-    /// Frames the capture stage published.
-    pub produced: u64,
+    /// Frames the capture stage published (none with an external camera: its driver counts).
+    pub produced: Option<u64>,
     /// Decisions received.
     pub decided: u64,
     /// Frames dropped, summed over all edges.
     pub dropped: u64,
     /// produced - decided - dropped: frames unaccounted for (0 in a healthy run).
-    pub unaccounted: i64,
+    pub unaccounted: Option<i64>,
 }
 
 /// The whole report.
@@ -131,13 +131,13 @@ impl RunReport {
         let mut warnings = Vec::new();
         let mut e2e = None;
         let mut stages = Vec::new();
-        let mut produced = 0;
+        let mut produced = None;
         let mut dropped = tally.monitor_drops;
         for o in &outcomes {
             let r = &o.report;
             warnings.extend(r.warnings.iter().cloned());
             if r.name == "capture" {
-                produced = r.published;
+                produced = Some(r.published);
             }
             dropped += r.drops + r.loan_failures;
             stages.push(StageRow {
@@ -167,7 +167,7 @@ impl RunReport {
                 produced,
                 decided: tally.decisions,
                 dropped,
-                unaccounted: produced as i64 - tally.decisions as i64 - dropped as i64,
+                unaccounted: produced.map(|p| p as i64 - tally.decisions as i64 - dropped as i64),
             },
             decisions: tally.by_status,
             rejects: tally.by_reason,
@@ -236,9 +236,13 @@ impl RunReport {
             ));
         }
         let f = &self.frames;
+        let opt = |v: Option<i64>| v.map_or("-".to_string(), |v| v.to_string());
         s.push_str(&format!(
             "frames: produced {} decided {} dropped {} unaccounted {}\n",
-            f.produced, f.decided, f.dropped, f.unaccounted
+            opt(f.produced.map(|p| p as i64)),
+            f.decided,
+            f.dropped,
+            opt(f.unaccounted)
         ));
         let list = |m: &BTreeMap<&str, u64>| {
             m.iter()

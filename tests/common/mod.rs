@@ -1,0 +1,163 @@
+//! Helpers shared by the integration tests: unique service names per test, spawning the
+//! `dynamo` binary, bounded waits, and the iceoryx2 cleanup check.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+/// Service prefix and iceoryx2 file prefix unique to one test in one test process, so
+/// parallel tests and parallel test runs never share a service.
+#[derive(Debug, Clone)]
+pub struct Isolation {
+    /// Service-name prefix (`dynamo_test/<pid>_<n>/`).
+    pub prefix: String,
+    /// iceoryx2 file prefix (`iox2_dt<pid>x<n>_`).
+    pub file_prefix: String,
+}
+
+impl Isolation {
+    /// A fresh pair for `test`.
+    pub fn new(test: &str) -> Self {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        Self {
+            prefix: format!("dynamo_test/{test}_{pid}_{n}/"),
+            file_prefix: format!("iox2_dt{pid}x{n}_"),
+        }
+    }
+
+    /// `--set` arguments selecting these names.
+    pub fn args(&self) -> Vec<String> {
+        vec![
+            "--set".into(),
+            format!("pipeline.prefix=\"{}\"", self.prefix),
+            "--set".into(),
+            format!("pipeline.iceoryx2_file_prefix=\"{}\"", self.file_prefix),
+        ]
+    }
+
+    /// A transport for the test's own ports.
+    pub fn transport(&self) -> dynamo_pipeline::transport::Transport {
+        dynamo_pipeline::transport::Transport::new(&self.prefix, &self.file_prefix)
+            .expect("transport")
+    }
+
+    /// iceoryx2 files of this test still present in /dev/shm and /tmp/iceoryx2, except the
+    /// 16-byte global management segment (a node counter iceoryx2 keeps by design).
+    pub fn leftover_files(&self) -> Vec<PathBuf> {
+        let mut out = Vec::new();
+        for dir in [
+            "/dev/shm",
+            "/tmp/iceoryx2",
+            "/tmp/iceoryx2/nodes",
+            "/tmp/iceoryx2/services",
+        ] {
+            if let Ok(rd) = std::fs::read_dir(dir) {
+                for e in rd.flatten() {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    if name.starts_with(&self.file_prefix) && !name.ends_with(".global_mgmt") {
+                        out.push(e.path());
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Remove the global management segment this test's prefix created.
+    pub fn remove_global_segment(&self) {
+        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+            for e in rd.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with(&self.file_prefix) && name.ends_with(".global_mgmt") {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+}
+
+/// The dynamo binary under test.
+pub fn dynamo() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dynamo"))
+}
+
+/// Spawn dynamo with arguments, stdout and stderr piped.
+pub fn spawn(args: &[String]) -> Child {
+    dynamo()
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn dynamo")
+}
+
+/// Send a signal to a child we started.
+pub fn signal(child: &Child, sig: i32) {
+    // SAFETY: plain kill(2) on the pid of a child this test spawned.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+/// Wait for a child to exit, at most `limit`; kill it and panic if it does not.
+pub fn wait_exit(child: &mut Child, limit: Duration, what: &str) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().expect("try_wait") {
+            return st;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{what} did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Collect a finished child's stdout and stderr.
+pub fn output(child: Child) -> (String, String) {
+    let out = child.wait_with_output().expect("output");
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Kill a child on drop, so a failing test leaves no process behind.
+pub struct Guard(pub Option<Child>);
+
+impl Guard {
+    /// Wrap.
+    pub fn new(c: Child) -> Self {
+        Self(Some(c))
+    }
+    /// The child.
+    pub fn child(&mut self) -> &mut Child {
+        self.0.as_mut().expect("child present")
+    }
+    /// Take it out (the test handles its exit).
+    pub fn take(&mut self) -> Child {
+        self.0.take().expect("child present")
+    }
+}
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Settings that keep debug-build tests quick: few, small pre-rendered scenes.
+pub fn quick_scene_args() -> Vec<String> {
+    vec!["--set".into(), "camera.scene_count=2".into()]
+}

@@ -1,0 +1,127 @@
+//! `dynamo run` end to end on synthetic scenes: every grasp decision's point lies on the
+//! target (checked against the frame's own instance mask), with joint vectors and a
+//! trajectory duration; `--json` carries the whole table.
+
+mod common;
+
+use common::*;
+use dynamo_pipeline::frames::{DecisionStatus, GraspDecision};
+use dynamo_rt_config::Config;
+use std::time::{Duration, Instant};
+
+const SCENES: usize = 3;
+
+fn grasps_lie_on_target(scorer: &str) {
+    let iso = Isolation::new(&format!("e2e_{scorer}"));
+    let frames = 30u64;
+    let sets = [
+        format!("infer.scorer=\"{scorer}\""),
+        format!("camera.scene_count={SCENES}"),
+        "pipeline.camera_rate_hz=60".to_string(),
+    ];
+    // The same configuration the child uses, to regenerate its frames here.
+    let mut cfg = Config::default();
+    cfg.camera.scene_count = SCENES;
+    let scenes: Vec<_> = (0..SCENES as u64)
+        .map(|k| dynamo_capture::synthetic_frame(&cfg, cfg.camera.seed + k).frame)
+        .collect();
+
+    let transport = iso.transport();
+    let node = transport.node("test_monitor").expect("node");
+    let decisions = transport
+        .subscriber::<GraspDecision>(&node)
+        .expect("subscriber");
+    let mut args = vec![
+        "run".to_string(),
+        "--frames".into(),
+        frames.to_string(),
+        "--json".into(),
+    ];
+    args.extend(iso.args());
+    for s in &sets {
+        args.extend(["--set".to_string(), s.clone()]);
+    }
+    let mut g = Guard::new(spawn(&args));
+    let mut grasps = 0;
+    let mut seen = 0;
+    let start = Instant::now();
+    while seen < frames {
+        if g.child().try_wait().unwrap().is_some() {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "timed out after {seen} decisions"
+        );
+        decisions.wait(Duration::from_millis(50));
+        while let Some(s) = decisions.next().unwrap() {
+            seen += 1;
+            let d = *s.payload();
+            let seq = s.user_header().sequence;
+            if d.status != DecisionStatus::Grasp as u32 {
+                continue;
+            }
+            grasps += 1;
+            let f = &scenes[(seq % SCENES as u64) as usize];
+            let (u, v) = (
+                d.candidate.pixel_u.round() as usize,
+                d.candidate.pixel_v.round() as usize,
+            );
+            assert!(
+                u < f.width as usize && v < f.height as usize,
+                "pixel ({u}, {v}) outside the image"
+            );
+            let id = f.mask[v * f.width as usize + u];
+            assert_eq!(
+                id as u32, f.target_id,
+                "{scorer}: frame {seq} grasp pixel ({u}, {v}) is on id {id}, target {}",
+                f.target_id
+            );
+            assert!(d.trajectory_duration_s > 0.0 && d.trajectory_duration_s.is_finite());
+            assert!(d
+                .grasp_joints_rad
+                .iter()
+                .chain(&d.pregrasp_joints_rad)
+                .all(|q| q.is_finite()));
+            assert!(d.candidate.seal_score >= 0.0 && d.candidate.seal_score <= 1.0);
+        }
+    }
+    let status = wait_exit(g.child(), Duration::from_secs(60), "dynamo run");
+    let (stdout, stderr) = output(g.take());
+    assert!(status.success(), "{stderr}");
+    assert!(
+        grasps >= 5,
+        "{scorer}: only {grasps} grasp decisions of {seen}"
+    );
+    let v: serde_json::Value = serde_json::from_str(&stdout).expect("json report");
+    let names: Vec<&str> = v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["capture", "crop", "infer", "cluster", "reach"]);
+    for s in v["stages"].as_array().unwrap() {
+        for k in ["p50_us", "p90_us", "p99_us", "p999_us", "max_us", "count"] {
+            assert!(s["processing"][k].is_number(), "{k} missing in {s}");
+        }
+        assert!(s["budget_us"].is_number() && s["misses"].is_number() && s["drops"].is_number());
+    }
+    let published = v["end_to_end"]["latency"]["count"].as_u64().unwrap();
+    assert!(published >= v["frames"]["decided"].as_u64().unwrap(), "{v}");
+    drop(decisions);
+    drop(node);
+    let left = iso.leftover_files();
+    iso.remove_global_segment();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn seal_grasps_lie_on_the_target() {
+    grasps_lie_on_target("seal");
+}
+
+#[test]
+fn centroid_grasps_lie_on_the_target() {
+    grasps_lie_on_target("centroid");
+}
