@@ -16,7 +16,7 @@ pub fn time_n<F: FnMut()>(n: usize, warmup: usize, mut f: F) -> LatencyHistogram
     for _ in 0..warmup {
         f();
     }
-    let mut h = LatencyHistogram::new();
+    let mut h = LatencyHistogram::fine();
     for _ in 0..n {
         let t = now_ns();
         f();

@@ -51,13 +51,6 @@ impl StageBench {
         }
         s
     }
-
-    fn p50(&self, name: &str) -> f64 {
-        self.timings
-            .iter()
-            .find(|t| t.name == name)
-            .map_or(f64::NAN, |t| t.latency.p50_us)
-    }
 }
 
 /// Synthetic frames as camera-edge payloads on the heap.
@@ -154,9 +147,10 @@ fn brute_force_dbscan(points: &[(i32, i32)], eps: f32, min_samples: usize) -> us
 
 /// Cluster stage and seal map on realistic maps, against brute-force DBSCAN.
 pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
-    let frames = synthetic_frames(cfg, 4);
+    let frames = synthetic_frames(cfg, 8);
     let mut scratch = CropScratch::new();
     let seal = SealParams::from_config(&cfg.infer);
+    let radius = cfg.infer.normal_radius_m as f32;
     let mut normals = NormalMap::new();
     let mut tensors = Vec::new();
     let mut maps = Vec::new();
@@ -164,17 +158,17 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         let mut t = boxed_zeroed::<CropTensor>();
         if crop(&ImageView::of_frame(f), &cfg.crop, &mut scratch, &mut t).is_ok() {
             let mut m = vec![0.0f32; GRID_CELLS];
-            normals.compute(&t, cfg.infer.normal_radius_m as f32);
+            normals.compute(&t, radius);
             seal_map(&t, &normals, &seal, &mut m);
             tensors.push(t);
             maps.push(m);
         }
     }
     let mut k = 0;
-    let seal_t = time_n(iterations, 2, || {
+    let normals_t = time_n(iterations, 2, || {
         let t = &tensors[k % tensors.len()];
         k += 1;
-        normals.compute(t, cfg.infer.normal_radius_m as f32);
+        normals.compute(t, radius);
         black_box(&normals.has_normal);
     });
     let mut map_out = vec![0.0f32; GRID_CELLS];
@@ -182,7 +176,7 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
     let seal_map_t = time_n(iterations, 2, || {
         let t = &tensors[k % tensors.len()];
         k += 1;
-        normals.compute(t, cfg.infer.normal_radius_m as f32);
+        normals.compute(t, radius);
         seal_map(t, &normals, &seal, &mut map_out);
         black_box(&map_out);
     });
@@ -198,77 +192,81 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
             &picks,
             &cfg.cluster,
             &seal,
-            cfg.infer.normal_radius_m as f32,
+            radius,
             &mut cands,
         ));
     });
-    let mut grid = GridDbscan::new(cfg.cluster.eps_px, cfg.cluster.min_samples);
-    let selections: Vec<Vec<bool>> = maps
+    // DBSCAN on two inputs: the synthetic seal map with the most cells over the threshold (as
+    // the cluster stage selects them), and a model-like map with two round high-affordance
+    // blobs of radius 25 cells.
+    let largest: Vec<bool> = maps
         .iter()
         .zip(&tensors)
         .map(|(m, t)| {
             (0..GRID_CELLS)
                 .map(|i| m[i] * t.channel(3)[i] >= cfg.cluster.threshold)
-                .collect()
+                .collect::<Vec<bool>>()
         })
-        .collect();
-    let points: Vec<Vec<(i32, i32)>> = selections
-        .iter()
-        .map(|s| {
-            (0..GRID_CELLS)
-                .filter(|&i| s[i])
-                .map(|i| ((i / GRID) as i32, (i % GRID) as i32))
-                .collect()
-        })
-        .collect();
-    let mut k = 0;
-    let grid_t = time_n(iterations, 5, || {
-        let i = k % selections.len();
-        k += 1;
-        black_box(grid.run(&selections[i]));
-    });
-    let bf_iters = (iterations / 20).max(3);
-    let mut k = 0;
-    let bf_t = time_n(bf_iters, 1, || {
-        let i = k % points.len();
-        k += 1;
-        black_box(brute_force_dbscan(
-            &points[i],
-            cfg.cluster.eps_px,
-            cfg.cluster.min_samples,
+        .max_by_key(|s| s.iter().filter(|&&x| x).count())
+        .expect("at least one map");
+    let mut blobs = vec![false; GRID_CELLS];
+    for (cr, cc) in [(90i32, 90i32), (170, 160)] {
+        for r in 0..GRID as i32 {
+            for c in 0..GRID as i32 {
+                if (r - cr).pow(2) + (c - cc).pow(2) <= 25 * 25 {
+                    blobs[r as usize * GRID + c as usize] = true;
+                }
+            }
+        }
+    }
+    let mut grid = GridDbscan::new(cfg.cluster.eps_px, cfg.cluster.min_samples);
+    let mut timings = vec![
+        Timing {
+            name: "normal map (summed-area tables)".into(),
+            latency: normals_t.summary(),
+        },
+        Timing {
+            name: "seal map (normals + S_deform, all cells)".into(),
+            latency: seal_map_t.summary(),
+        },
+        Timing {
+            name: "cluster stage (mask, DBSCAN, candidates)".into(),
+            latency: cluster_t.summary(),
+        },
+    ];
+    let mut ratios = Vec::new();
+    for (label, sel) in [("seal map", &largest), ("model-like blobs", &blobs)] {
+        let pts: Vec<(i32, i32)> = (0..GRID_CELLS)
+            .filter(|&i| sel[i])
+            .map(|i| ((i / GRID) as i32, (i % GRID) as i32))
+            .collect();
+        let g = time_n(iterations, 5, || {
+            black_box(grid.run(sel));
+        });
+        let bf = time_n((iterations / 20).max(3), 1, || {
+            black_box(brute_force_dbscan(
+                &pts,
+                cfg.cluster.eps_px,
+                cfg.cluster.min_samples,
+            ));
+        });
+        ratios.push((
+            format!(
+                "{label} ({} points): brute-force DBSCAN p50 / grid DBSCAN p50",
+                pts.len()
+            ),
+            bf.summary().p50_us / g.summary().p50_us,
         ));
-    });
-    let mean_points = points.iter().map(|p| p.len()).sum::<usize>() / points.len().max(1);
-    let mut b = StageBench {
-        timings: vec![
-            Timing {
-                name: "normal map (summed-area tables)".into(),
-                latency: seal_t.summary(),
-            },
-            Timing {
-                name: "seal map (normals + S_deform, all cells)".into(),
-                latency: seal_map_t.summary(),
-            },
-            Timing {
-                name: "cluster stage (mask, DBSCAN, candidates)".into(),
-                latency: cluster_t.summary(),
-            },
-            Timing {
-                name: format!("grid DBSCAN ({mean_points} points avg)"),
-                latency: grid_t.summary(),
-            },
-            Timing {
-                name: "brute-force O(n^2) DBSCAN, same points".into(),
-                latency: bf_t.summary(),
-            },
-        ],
-        ratios: vec![],
-    };
-    let r = b.p50("brute-force O(n^2) DBSCAN, same points")
-        / b.p50(&format!("grid DBSCAN ({mean_points} points avg)"));
-    b.ratios
-        .push(("brute-force DBSCAN p50 / grid DBSCAN p50".into(), r));
-    b
+        timings.push(Timing {
+            name: format!("grid DBSCAN, {label} ({} pts)", pts.len()),
+            latency: g.summary(),
+        });
+        timings.push(Timing {
+            name: format!("brute-force DBSCAN, {label} ({} pts)", pts.len()),
+            latency: bf.summary(),
+        });
+    }
+    StageBench { timings, ratios }
 }
 
 /// IK per call and the whole reach stage per frame (including ruckig).

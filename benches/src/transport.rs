@@ -8,7 +8,10 @@
 //!   send (+ notify in WaitSet mode); the consumer wakes in a WaitSet or spins on `receive`;
 //! - crossbeam: clone the frame into an owned `Vec<u8>` (what a copying transport must do)
 //!   and send it; the consumer blocks in `recv` or spins on `try_recv`.
-//! The threads are pinned to cores 0 and 1 when the machine has two or more.
+//! With `DYNAMO_BENCH_PIN=1` the threads are pinned to cores 0 and 1. By default the
+//! scheduler places them: on this project's 2-vCPU VM, pinning the two spinning threads
+//! produced 4 ms stalls in the iceoryx2 busy-poll case (one scheduler tick; the vCPUs are
+//! shared with the host), which measure the VM, not the transport.
 
 use dynamo_pipeline::latency::{LatencyHistogram, LatencySummary};
 use dynamo_pipeline::rt::{now_ns, pin_current_thread};
@@ -49,6 +52,9 @@ pub struct TransportBench {
 }
 
 fn pin(core: usize) {
+    if std::env::var_os("DYNAMO_BENCH_PIN").is_none() {
+        return;
+    }
     if dynamo_rt_config::available_cpus() > core {
         let _ = pin_current_thread(core);
     }
@@ -108,7 +114,7 @@ fn iceoryx2_hop(bytes: usize, busy: bool, iterations: usize) -> LatencySummary {
                 .create::<Ipc>()
                 .expect("waitset");
             let _g = ws.attach_notification(&listener).expect("attach");
-            let mut hist = LatencyHistogram::new();
+            let mut hist = LatencyHistogram::fine();
             ready.wait();
             while !done.load(Ordering::Relaxed) {
                 if !busy {
@@ -209,7 +215,7 @@ fn crossbeam_hop(bytes: usize, busy: bool, iterations: usize) -> LatencySummary 
     let (ack_tx, ack_rx) = crossbeam_channel::bounded::<u64>(1);
     let consumer = std::thread::spawn(move || -> LatencyHistogram {
         pin(1);
-        let mut hist = LatencyHistogram::new();
+        let mut hist = LatencyHistogram::fine();
         loop {
             let msg = if busy {
                 loop {

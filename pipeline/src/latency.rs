@@ -35,6 +35,15 @@ impl LatencyHistogram {
         Self { hist }
     }
 
+    /// A histogram with 1 ns resolution at the low end, for benchmarks of sub-microsecond
+    /// operations (the stage histograms keep the 1 us floor).
+    pub fn fine() -> Self {
+        let mut hist = Histogram::new_with_bounds(1, HIST_HIGH_NS, HIST_SIGFIG)
+            .expect("static histogram bounds are valid");
+        hist.auto(false);
+        Self { hist }
+    }
+
     /// Record one value in ns (values past 10 s saturate; never allocates).
     pub fn record_ns(&mut self, ns: u64) {
         self.hist.saturating_record(ns.max(1));
@@ -119,6 +128,8 @@ pub struct StageReport {
     pub loan_failures: u64,
     /// Thread CPU time, ns.
     pub cpu_time_ns: u64,
+    /// Heap allocations made while processing frames (loan to publish), if counted.
+    pub allocations: Option<u64>,
     /// Start-up warnings (RT privileges not granted, ...).
     pub warnings: Vec<String>,
 }
@@ -137,6 +148,7 @@ impl StageReport {
             rejected: 0,
             loan_failures: 0,
             cpu_time_ns: 0,
+            allocations: None,
             warnings: Vec::new(),
         }
     }

@@ -103,3 +103,19 @@ pub fn thread_cpu_time_ns() -> u64 {
     unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
+
+/// Source of a per-thread allocation counter (installed by a binary that wraps the global
+/// allocator; see `tools/dynamo/src/alloc_count.rs`). Without one, allocation counts read 0
+/// and are reported as unknown.
+static ALLOC_COUNTER: std::sync::OnceLock<fn() -> u64> = std::sync::OnceLock::new();
+
+/// Install the per-thread allocation counter (once, at start-up).
+pub fn set_allocation_counter(counter: fn() -> u64) {
+    let _ = ALLOC_COUNTER.set(counter);
+}
+
+/// Heap allocations made by the calling thread so far, if a counter is installed.
+#[inline]
+pub fn thread_allocations() -> Option<u64> {
+    ALLOC_COUNTER.get().map(|f| f())
+}

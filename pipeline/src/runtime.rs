@@ -134,6 +134,12 @@ pub struct StageOutcome {
     pub end_to_end: Option<EndToEnd>,
 }
 
+fn count_allocations(report: &mut StageReport, before: Option<u64>) {
+    if let (Some(b), Some(a)) = (before, crate::rt::thread_allocations()) {
+        *report.allocations.get_or_insert(0) += a - b;
+    }
+}
+
 fn wait_set() -> Result<WaitSet<Ipc>, PipelineError> {
     WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -208,6 +214,7 @@ where
             continue;
         };
         let enter = now_ns();
+        let allocs_before = crate::rt::thread_allocations();
         let in_header = *sample.user_header();
         let mut header = in_header;
         header.stage_enter_ns[settings.id as usize] = enter;
@@ -240,6 +247,7 @@ where
         header.stage_leave_ns[settings.id as usize] = leave;
         header.frames_lost_upstream = in_header.frames_lost_upstream + input.drops();
         let published = output.send(out, header)?;
+        count_allocations(&mut report, allocs_before);
         report.published += 1;
         report.record(
             leave - enter,
@@ -308,6 +316,7 @@ where
             break;
         }
         let enter = now_ns();
+        let allocs_before = crate::rt::thread_allocations();
         let tick = next_tick;
         next_tick += period_ns;
         if enter > next_tick {
@@ -335,6 +344,7 @@ where
         header.stage_enter_ns[0] = enter;
         header.stage_leave_ns[0] = leave;
         output.send(out, header)?;
+        count_allocations(&mut report, allocs_before);
         report.published += 1;
         report.record(leave - enter, enter.saturating_sub(tick));
         sequence += 1;

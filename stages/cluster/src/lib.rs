@@ -42,6 +42,8 @@ pub struct RankedPick {
     pub score: f32,
     /// Cells in the cluster.
     pub size: u32,
+    /// Cluster label (DBSCAN order); breaks ties in the ranking.
+    pub label: u32,
 }
 
 /// The post-processing with its preallocated buffers.
@@ -100,6 +102,7 @@ impl Selector {
                 col: i % GRID,
                 score: max,
                 size: 1,
+                label: 0,
             });
             return &self.picks;
         }
@@ -119,17 +122,20 @@ impl Selector {
                 s.3 += 1;
             }
         }
-        for s in &self.sums {
+        for (label, s) in self.sums.iter().enumerate() {
             let k = s.3 as f64;
             self.picks.push(RankedPick {
                 row: (s.0 / k) as usize,
                 col: (s.1 / k) as usize,
                 score: (s.2 / k) as f32,
                 size: s.3,
+                label: label as u32,
             });
         }
-        // Stable: equal means keep cluster order (the original's strict '>' keeps the first).
-        self.picks.sort_by(|a, b| b.score.total_cmp(&a.score));
+        // Equal means keep cluster order (the original's strict '>' keeps the first); the
+        // unstable sort with the label as tie-break needs no scratch allocation.
+        self.picks
+            .sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.label.cmp(&b.label)));
         if self.picks.is_empty() {
             let (mut sr, mut sc, mut k) = (0f64, 0f64, 0u32);
             for (i, &v) in self.masked.iter().enumerate() {
@@ -144,6 +150,7 @@ impl Selector {
                 col: (sc / k as f64) as usize,
                 score: max,
                 size: k,
+                label: 0,
             });
         }
         &self.picks

@@ -1,5 +1,7 @@
 //! `dynamo`: run the grasp-decision pipeline, one of its stages, its benchmarks and tools.
 
+mod alloc_count;
+mod camera_tools;
 mod launch;
 mod report;
 mod tools;
@@ -10,6 +12,9 @@ use dynamo_pipeline::frames::StageId;
 use dynamo_rt_config::{Config, ConfigError};
 use std::path::PathBuf;
 use std::process::ExitCode;
+
+#[global_allocator]
+static ALLOCATOR: alloc_count::CountingAllocator = alloc_count::CountingAllocator;
 
 /// Exit status for a configuration error (nothing was started).
 const EXIT_CONFIG: u8 = 2;
@@ -105,6 +110,10 @@ enum Command {
     Cluster(tools::ClusterArgs),
     /// The chosen grasp of an analytic scorer on a recorded frame.
     Score(tools::ScoreArgs),
+    /// Play a recording into the camera service (recorded rate, a fixed rate, or max).
+    Replay(camera_tools::ReplayArgs),
+    /// Write the frames of the live camera service into a recording directory.
+    Record(camera_tools::RecordArgs),
 }
 
 #[derive(Subcommand)]
@@ -181,6 +190,7 @@ fn config_or_exit(args: &ConfigArgs) -> Result<Config, ExitCode> {
 }
 
 fn main() -> ExitCode {
+    dynamo_pipeline::rt::set_allocation_counter(alloc_count::thread_allocations);
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,
@@ -276,5 +286,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Scene(a) => tools::scene(a),
         Command::Cluster(a) => tools::cluster(a),
         Command::Score(a) => tools::score(a),
+        Command::Replay(a) => camera_tools::replay(a),
+        Command::Record(a) => camera_tools::record(a),
     }
 }

@@ -68,6 +68,8 @@ pub struct StageRow {
     pub rejected: u64,
     /// Thread CPU time, ms.
     pub cpu_ms: f64,
+    /// Heap allocations per processed frame on the hot path (None = not counted).
+    pub allocations_per_frame: Option<f64>,
 }
 
 /// End-to-end row.
@@ -150,6 +152,7 @@ impl RunReport {
                 published: r.published,
                 rejected: r.rejected,
                 cpu_ms: r.cpu_time_ns as f64 / 1e6,
+                allocations_per_frame: r.allocations.map(|a| a as f64 / r.published.max(1) as f64),
             });
             if let Some(e) = &o.end_to_end {
                 e2e = Some(EndToEndRow {
@@ -187,7 +190,7 @@ impl RunReport {
     pub fn table(&self) -> String {
         let mut s = String::new();
         s.push_str(&format!(
-            "{:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>6} {:>9} {:>9}\n",
+            "{:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>6} {:>9} {:>9} {:>8}\n",
             "stage",
             "count",
             "p50_us",
@@ -199,20 +202,34 @@ impl RunReport {
             "misses",
             "drops",
             "q_p50_us",
-            "q_p99_us"
+            "q_p99_us",
+            "allocs/f"
         ));
         let row = |name: &str,
                    l: &LatencySummary,
                    budget: u64,
                    misses: u64,
                    drops: String,
-                   q: Option<&LatencySummary>| {
+                   q: Option<&LatencySummary>,
+                   allocs: Option<f64>| {
             let (qp50, qp99) = q.map_or(("-".to_string(), "-".to_string()), |q| {
                 (format!("{:.1}", q.p50_us), format!("{:.1}", q.p99_us))
             });
             format!(
-                "{:<12} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>7} {:>6} {:>9} {:>9}\n",
-                name, l.count, l.p50_us, l.p90_us, l.p99_us, l.p999_us, l.max_us, budget, misses, drops, qp50, qp99
+                "{:<12} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>7} {:>6} {:>9} {:>9} {:>8}\n",
+                name,
+                l.count,
+                l.p50_us,
+                l.p90_us,
+                l.p99_us,
+                l.p999_us,
+                l.max_us,
+                budget,
+                misses,
+                drops,
+                qp50,
+                qp99,
+                allocs.map_or("-".to_string(), |a| format!("{a:.1}"))
             )
         };
         for st in &self.stages {
@@ -223,6 +240,7 @@ impl RunReport {
                 st.misses,
                 st.drops.to_string(),
                 Some(&st.queueing),
+                st.allocations_per_frame,
             ));
         }
         if let Some(e) = &self.end_to_end {
@@ -232,6 +250,7 @@ impl RunReport {
                 e.budget_us,
                 e.misses,
                 "-".into(),
+                None,
                 None,
             ));
         }

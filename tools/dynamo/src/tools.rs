@@ -212,7 +212,8 @@ pub struct MetaArgs {
 }
 
 impl MetaArgs {
-    fn overrides(&self) -> Result<MetaOverrides> {
+    /// The meta overrides these flags select.
+    pub fn overrides(&self) -> Result<MetaOverrides> {
         let mut o = match self.preset.as_deref() {
             None => MetaOverrides::default(),
             Some("dynamo-grasp") => MetaOverrides::dynamo_grasp(),

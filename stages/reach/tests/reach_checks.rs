@@ -1,0 +1,157 @@
+//! The reach decision on the default cell: a reachable grasp yields joints and a trajectory
+//! whose every sample respects the limits; bad candidates yield a status, never a panic.
+
+use dynamo_pipeline::frames::{DecisionStatus, GraspCandidate, GraspDecision};
+use dynamo_reach::kinematics::matrix_to_isometry;
+use dynamo_reach::planner::{ArmState, ReachPlanner};
+use dynamo_rt_config::Config;
+use nalgebra::{Point3, Vector3};
+
+/// A candidate at base-frame point `p` approached along base direction `v`, expressed in the
+/// camera frame of the observation pose.
+fn candidate(planner: &ReachPlanner, cfg: &Config, p: [f64; 3], v: [f64; 3]) -> GraspCandidate {
+    let cam = planner.camera_pose(&cfg.camera.observation_pose_rad);
+    let pc = cam.inverse() * Point3::from(Vector3::from(p));
+    let vc = (cam.rotation.inverse() * Vector3::from(v)).normalize();
+    GraspCandidate {
+        point_m: [pc.x as f32, pc.y as f32, pc.z as f32],
+        approach: [vc.x as f32, vc.y as f32, vc.z as f32],
+        score: 1.0,
+        seal_score: 1.0,
+        cluster_size: 10,
+        ..Default::default()
+    }
+}
+
+fn plan(planner: &mut ReachPlanner, cfg: &Config, c: GraspCandidate) -> GraspDecision {
+    let mut d = GraspDecision::default();
+    let state = ArmState::at_rest(cfg.robot.home_pose_rad);
+    planner.plan(&[c], &cfg.camera.observation_pose_rad, &state, &mut d);
+    d
+}
+
+#[test]
+fn reachable_grasp_has_joints_and_a_limit_respecting_trajectory() {
+    let cfg = Config::default();
+    let mut planner = ReachPlanner::new(&cfg);
+    let b = cfg.reach.bin_center_m;
+    // An object face 5 cm in front of the bin's back wall, at mid height, pushed along +x.
+    let p = [b[0] + 0.05, b[1], b[2] - 0.03];
+    let c = candidate(&planner, &cfg, p, [1.0, 0.0, 0.0]);
+    let d = plan(&mut planner, &cfg, c);
+    assert_eq!(
+        d.status,
+        DecisionStatus::Grasp as u32,
+        "status {}",
+        d.status
+    );
+    assert!(d.trajectory_duration_s > 0.0);
+    // The grasp joints put the TCP on p with its z axis along v.
+    let kin = planner.kinematics();
+    let flange = matrix_to_isometry(&kin.fk_matrix(&d.grasp_joints_rad));
+    let tcp = flange * nalgebra::Translation3::from(Vector3::from(cfg.reach.flange_tcp_xyz_m));
+    let err = (tcp.translation.vector - Vector3::from(p)).norm();
+    assert!(err < 1e-3, "TCP {} m from p", err);
+    let z = tcp.rotation * Vector3::z();
+    assert!((z - Vector3::x()).norm() < 1e-6, "approach axis {z}");
+    // Replay with ruckig's own sampling every 2 ms (one UR control cycle).
+    let (q_min, q_max) = planner.limits();
+    let (v_max, a_max, _) = planner.dynamic_limits();
+    let samples = planner.trajectory_samples(0.002);
+    assert!(samples.len() > 10);
+    for (t, q, dq, ddq) in &samples {
+        for j in 0..6 {
+            assert!(
+                q[j] >= q_min[j] - 1e-9 && q[j] <= q_max[j] + 1e-9,
+                "t={t}: joint {j} at {}",
+                q[j]
+            );
+            assert!(
+                dq[j].abs() <= v_max[j] + 1e-6,
+                "t={t}: joint {j} speed {}",
+                dq[j]
+            );
+            assert!(
+                ddq[j].abs() <= a_max[j] + 1e-6,
+                "t={t}: joint {j} acceleration {}",
+                ddq[j]
+            );
+        }
+    }
+    let (_, q_end, dq_end, _) = samples.last().unwrap();
+    for j in 0..6 {
+        assert!((q_end[j] - d.pregrasp_joints_rad[j]).abs() < 1e-6);
+        assert!(dq_end[j].abs() < 1e-6);
+    }
+}
+
+#[test]
+fn bad_candidates_give_a_status_not_a_panic() {
+    let cfg = Config::default();
+    let mut planner = ReachPlanner::new(&cfg);
+    let b = cfg.reach.bin_center_m;
+    let ok = candidate(
+        &planner,
+        &cfg,
+        [b[0] + 0.05, b[1], b[2] - 0.03],
+        [1.0, 0.0, 0.0],
+    );
+    let mut nan = ok;
+    nan.approach = [f32::NAN, 0.0, 1.0];
+    let mut zero = ok;
+    zero.approach = [0.0; 3];
+    let mut nan_p = ok;
+    nan_p.point_m[1] = f32::NAN;
+    for (what, c) in [
+        ("NaN approach", nan),
+        ("zero approach", zero),
+        ("NaN point", nan_p),
+    ] {
+        let d = plan(&mut planner, &cfg, c);
+        assert_eq!(d.status, DecisionStatus::Unreachable as u32, "{what}");
+        assert!(d.grasp_joints_rad.iter().all(|q| q.is_finite()));
+    }
+    // Beyond reach: 3 m away.
+    let far = candidate(&planner, &cfg, [3.0, 0.0, 0.3], [1.0, 0.0, 0.0]);
+    assert_eq!(
+        plan(&mut planner, &cfg, far).status,
+        DecisionStatus::Unreachable as u32
+    );
+    // Inside the shoulder cylinder: right above the base, approached downward.
+    let inside = candidate(&planner, &cfg, [0.0, 0.02, 0.5], [0.0, 0.0, -1.0]);
+    assert_eq!(
+        plan(&mut planner, &cfg, inside).status,
+        DecisionStatus::Unreachable as u32
+    );
+    // Through the bin's side wall: approach from +y outside the bin.
+    let wall = candidate(&planner, &cfg, [b[0], b[1] + 0.19, b[2]], [0.0, -1.0, 0.0]);
+    let s = plan(&mut planner, &cfg, wall).status;
+    assert_ne!(
+        s,
+        DecisionStatus::Grasp as u32,
+        "an approach through the side wall must fail"
+    );
+    // No candidates at all.
+    let mut d = GraspDecision::default();
+    planner.plan(
+        &[],
+        &cfg.camera.observation_pose_rad,
+        &ArmState::at_rest(cfg.robot.home_pose_rad),
+        &mut d,
+    );
+    assert_eq!(d.status, DecisionStatus::NoCandidate as u32);
+}
+
+#[test]
+fn moving_arm_state_is_a_valid_trajectory_start() {
+    let cfg = Config::default();
+    let mut planner = ReachPlanner::new(&cfg);
+    let mut state = ArmState::at_rest(cfg.robot.home_pose_rad);
+    state.dq = [0.2, -0.1, 0.1, 0.0, 0.05, 0.0];
+    let target = cfg.robot.home_pose_rad.map(|q| q + 0.2);
+    let d = planner.trajectory_to(&state, &target).expect("trajectory");
+    assert!(d > 0.0);
+    // A start faster than the limits is refused, not passed to ruckig.
+    state.dq[0] = 100.0;
+    assert!(planner.trajectory_to(&state, &target).is_err());
+}

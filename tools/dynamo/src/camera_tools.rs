@@ -1,0 +1,189 @@
+//! `dynamo replay` (a recording played into the camera service, as a camera driver would) and
+//! `dynamo record` (frames of a live camera service written to a recording directory).
+
+use crate::tools::MetaArgs;
+use crate::{load_config, ConfigArgs};
+use anyhow::{anyhow, bail, Result};
+use clap::Args;
+use dynamo_capture::recording::{write_frame, FrameMeta, Recording};
+use dynamo_capture::PreparedFrame;
+use dynamo_pipeline::frames::{CameraFrame, FrameHeader};
+use dynamo_pipeline::rt::{now_ns, sleep_until_ns};
+use dynamo_pipeline::transport::Transport;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+/// `dynamo replay DIR`
+#[derive(Args)]
+pub struct ReplayArgs {
+    /// Recording directory.
+    dir: PathBuf,
+    /// `recorded` (the frames' capture-time spacing), `max` (as fast as possible) or a rate
+    /// in Hz.
+    #[arg(long, default_value = "recorded")]
+    rate: String,
+    /// Start over at the end.
+    #[arg(long = "loop")]
+    looping: bool,
+    /// Stop after this many frames (0 = the recording once, or forever with --loop).
+    #[arg(long, default_value_t = 0)]
+    frames: u64,
+    #[command(flatten)]
+    meta: MetaArgs,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+enum Pace {
+    Recorded,
+    Max,
+    Hz(f64),
+}
+
+/// `dynamo replay`
+pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
+    let cfg = load_config(&a.config).map_err(|e| anyhow!("invalid configuration: {e}"))?;
+    let pace = match a.rate.as_str() {
+        "recorded" => Pace::Recorded,
+        "max" => Pace::Max,
+        hz => match hz.parse::<f64>() {
+            Ok(v) if v.is_finite() && v > 0.0 && v <= 10_000.0 => Pace::Hz(v),
+            _ => bail!("--rate {hz:?}: use recorded, max or a rate in Hz (0, 10000]"),
+        },
+    };
+    let rec = Recording::open(&a.dir, a.meta.overrides()?)?;
+    let mut frames = Vec::with_capacity(rec.len());
+    let mut times = Vec::with_capacity(rec.len());
+    for i in 0..rec.len() {
+        let f = rec.load(i)?;
+        times.push(f.meta.capture_time_ns);
+        frames.push(PreparedFrame::from_recorded(&f));
+    }
+    let default_period = (1e9 / cfg.pipeline.camera_rate_hz) as u64;
+    let period = |i: usize| -> u64 {
+        match pace {
+            Pace::Max => 0,
+            Pace::Hz(hz) => (1e9 / hz) as u64,
+            Pace::Recorded => {
+                let n = times.len();
+                let (a, b) = (times[i % n], times[(i + 1) % n]);
+                if b > a && b - a < 1_000_000_000 {
+                    b - a
+                } else {
+                    default_period
+                }
+            }
+        }
+    };
+    let stop = crate::launch::install_signal_flag()?;
+    let transport = Transport::from_config(&cfg)?;
+    let node = transport.node(&format!("dynamo_replay_{}", std::process::id()))?;
+    let mut publisher = transport.publisher::<CameraFrame>(&node)?;
+    let limit = if a.frames > 0 {
+        a.frames
+    } else if a.looping {
+        u64::MAX
+    } else {
+        frames.len() as u64
+    };
+    let mut next = now_ns();
+    let mut sent = 0u64;
+    while sent < limit && !stop.load(Ordering::Relaxed) {
+        while now_ns() < next && !stop.load(Ordering::Relaxed) {
+            sleep_until_ns(next.min(now_ns() + 50_000_000));
+        }
+        let i = (sent % frames.len() as u64) as usize;
+        let t = now_ns();
+        let mut s = publisher.loan()?;
+        frames[i].write_into(sent, t, s.payload_mut());
+        publisher.send(
+            s,
+            FrameHeader {
+                sequence: sent,
+                capture_time_ns: t,
+                ..Default::default()
+            },
+        )?;
+        sent += 1;
+        next = next.max(t) + period(i);
+        if matches!(pace, Pace::Max) {
+            next = 0;
+        }
+    }
+    eprintln!(
+        "replayed {sent} frame(s) from {} into {}",
+        a.dir.display(),
+        transport.service_name(dynamo_pipeline::transport::Edge::Camera)
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dynamo record DIR`
+#[derive(Args)]
+pub struct RecordArgs {
+    /// Output directory.
+    dir: PathBuf,
+    /// Stop after this many frames (0 = until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0)]
+    frames: u64,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+/// `dynamo record`
+pub fn record(a: RecordArgs) -> Result<ExitCode> {
+    let cfg = load_config(&a.config).map_err(|e| anyhow!("invalid configuration: {e}"))?;
+    let stop = crate::launch::install_signal_flag()?;
+    let transport = Transport::from_config(&cfg)?;
+    let node = transport.node(&format!("dynamo_record_{}", std::process::id()))?;
+    let camera = transport.subscriber::<CameraFrame>(&node)?;
+    let (mut written, mut rejected) = (0u64, 0u64);
+    while !stop.load(Ordering::Relaxed) && (a.frames == 0 || written < a.frames) {
+        camera.wait(Duration::from_millis(50));
+        while let Some(s) = camera.next()? {
+            let f = s.payload();
+            if let Err(r) = f.validate() {
+                rejected += 1;
+                eprintln!(
+                    "frame {}: rejected ({})",
+                    s.user_header().sequence,
+                    r.name()
+                );
+                continue;
+            }
+            let meta = FrameMeta {
+                width: f.width,
+                height: f.height,
+                fx: f.fx,
+                fy: f.fy,
+                cx: f.cx,
+                cy: f.cy,
+                depth_unit_m: f.depth_unit_m,
+                target_id: f.target_id,
+                joint_positions_rad: f.joint_positions_rad,
+                capture_time_ns: f.capture_time_ns,
+                depth: String::new(),
+                mask: String::new(),
+            };
+            write_frame(
+                &a.dir,
+                written as usize,
+                &meta,
+                f.depth_pixels(),
+                f.mask_pixels(),
+            )?;
+            written += 1;
+            if a.frames > 0 && written >= a.frames {
+                break;
+            }
+        }
+    }
+    eprintln!(
+        "recorded {written} frame(s) into {} ({rejected} rejected, {} lost on the camera edge)",
+        a.dir.display(),
+        camera.drops()
+    );
+    Ok(ExitCode::SUCCESS)
+}
