@@ -266,7 +266,8 @@ fn bad_external_frames_are_rejected_counted_and_the_pipeline_keeps_running() {
             break;
         }
     }
-    let cases: Vec<(RejectReason, Box<dyn Fn(&mut CameraFrame)>)> = vec![
+    type Corruption = Box<dyn Fn(&mut CameraFrame)>;
+    let cases: Vec<(RejectReason, Corruption)> = vec![
         (RejectReason::BadDimensions, Box::new(|f| f.width = 5000)),
         (RejectReason::BadDimensions, Box::new(|f| f.height = 0)),
         (RejectReason::BadIntrinsics, Box::new(|f| f.fx = 0.0)),

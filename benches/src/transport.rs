@@ -8,6 +8,7 @@
 //!   send (+ notify in WaitSet mode); the consumer wakes in a WaitSet or spins on `receive`;
 //! - crossbeam: clone the frame into an owned `Vec<u8>` (what a copying transport must do)
 //!   and send it; the consumer blocks in `recv` or spins on `try_recv`.
+//!
 //! With `DYNAMO_BENCH_PIN=1` the threads are pinned to cores 0 and 1. By default the
 //! scheduler places them: on this project's 2-vCPU VM, pinning the two spinning threads
 //! produced 4 ms stalls in the iceoryx2 busy-poll case (one scheduler tick; the vCPUs are

@@ -651,7 +651,9 @@ mod tests {
     /// contract change: update the document and every external client.
     #[test]
     fn layout_is_stable() {
-        assert_eq!(size_of::<FrameHeader>(), 112);
+        assert_eq!(size_of::<FrameHeader>(), 120);
+        assert_eq!(offset_of!(FrameHeader, frames_lost_upstream), 104);
+        assert_eq!(offset_of!(FrameHeader, reject_reason), 112);
         assert_eq!(offset_of!(CameraFrame, width), 64);
         assert_eq!(offset_of!(CameraFrame, fx), 80);
         assert_eq!(offset_of!(CameraFrame, depth_unit_m), 96);

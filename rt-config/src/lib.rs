@@ -57,7 +57,7 @@ fn invalid(key: impl Into<String>, value: impl ToString, why: impl Into<String>)
 }
 
 /// The whole configuration of one pipeline instance (one robot cell).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Global settings: service prefix, rates, end-to-end budget, real-time privileges.
@@ -76,21 +76,6 @@ pub struct Config {
     pub reach: ReachConfig,
     /// The arm: kinematics and limits.
     pub robot: RobotConfig,
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Self {
-            pipeline: PipelineConfig::default(),
-            stages: StagesConfig::default(),
-            camera: CameraConfig::default(),
-            crop: CropConfig::default(),
-            infer: InferConfig::default(),
-            cluster: ClusterConfig::default(),
-            reach: ReachConfig::default(),
-            robot: RobotConfig::default(),
-        }
-    }
 }
 
 /// Global pipeline settings.

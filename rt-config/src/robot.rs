@@ -17,8 +17,14 @@ pub const JOINT_COUNT: usize = 6;
 /// The default observation pose the synthetic scenes are seen from (radians): flange at
 /// (0.25, -0.18, 0.30) m with its z axis along base +x, so the wrist camera looks horizontally
 /// into the bin's open face (image right = base -y, image down = base -z).
-pub const DEFAULT_OBSERVATION_POSE_RAD: [f64; 6] =
-    [-0.0426, -2.9483, 2.5269, 0.4215, -1.6134, 3.1416];
+pub const DEFAULT_OBSERVATION_POSE_RAD: [f64; 6] = [
+    -0.0426,
+    -2.9483,
+    2.5269,
+    0.4215,
+    -1.6134,
+    std::f64::consts::PI,
+];
 
 /// Default bin interior centre in the base frame, metres (open face toward -x, the robot).
 pub const DEFAULT_BIN_CENTER_M: [f64; 3] = [0.75, -0.18, 0.30];

@@ -127,7 +127,7 @@ pub fn synthetic_frame(cfg: &Config, seed: u64) -> SyntheticFrame {
             sigma_m: c.noise_sigma_m as f32,
             dropout: c.dropout as f32,
         };
-        let rendered = scene::render(&scene, &cam, noise, s ^ 0x6e6f_6973_65);
+        let rendered = scene::render(&scene, &cam, noise, s ^ 0x006e_6f69_7365);
         if let Some(target) = scene::choose_target(&scene, &rendered, min_pixels) {
             let depth = rendered.depth_counts(c.depth_unit_m as f32);
             return SyntheticFrame {

@@ -61,8 +61,8 @@ impl GridDbscan {
     /// Cluster the selected cells; returns the number of clusters.
     pub fn run(&mut self, selected: &[bool]) -> usize {
         assert_eq!(selected.len(), GRID_CELLS);
-        for cell in 0..GRID_CELLS {
-            self.labels[cell] = if selected[cell] { NOISE } else { UNSELECTED };
+        for (cell, &sel) in selected.iter().enumerate() {
+            self.labels[cell] = if sel { NOISE } else { UNSELECTED };
             self.is_core[cell] = 0;
         }
         for cell in 0..GRID_CELLS {

@@ -88,7 +88,8 @@ impl Selector {
             self.masked[i] = v;
             max = max.max(v);
         }
-        if !(max > 0.0) {
+        // NaN-safe: a map that is nowhere positive on the target has no candidate.
+        if max.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             return &self.picks;
         }
         if max < self.cfg.argmax_below {

@@ -59,7 +59,7 @@ pub fn smallest_eigenvector(a: [[f64; 3]; 3]) -> Option<[f64; 3]> {
         .copied()?;
     let n2 = norm2(&best);
     let scale = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
-    if !(n2 > 1e-24 * scale * scale * scale * scale) || !n2.is_finite() {
+    if !n2.is_finite() || n2 <= 1e-24 * scale * scale * scale * scale {
         return None;
     }
     let n = n2.sqrt();

@@ -119,7 +119,8 @@ fn is_target_surface(t: &CropTensor, cell: usize) -> bool {
 pub fn seal_score(t: &CropTensor, p: [f32; 3], n: [f32; 3], params: &SealParams) -> f32 {
     let approach = scale(n, -1.0);
     let optical_cos = approach[2] / dot(approach, approach).sqrt();
-    if !(optical_cos >= params.min_cos_optical) {
+    // NaN (degenerate normal) fails too.
+    if optical_cos.is_nan() || optical_cos < params.min_cos_optical {
         return 0.0;
     }
     let (t1, t2) = tangent_basis(n);

@@ -41,6 +41,9 @@ const WRIST_RADIUS_M: f64 = 0.045;
 /// Trajectory samples checked against the position limits.
 const TRAJECTORY_CHECKS: usize = 64;
 
+/// One trajectory sample: time (s), positions, velocities, accelerations.
+pub type TrajectorySample = (f64, Vec<f64>, Vec<f64>, Vec<f64>);
+
 /// The arm's current state (trajectory start).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmState {
@@ -379,7 +382,8 @@ impl ReachPlanner {
             // Ruckig rejects a start beyond its limits; such a state is the caller's error.
             if state.dq[j].abs() > self.v_max[j]
                 || state.ddq[j].abs() > self.a_max[j]
-                || !(self.j_max[j] > 0.0)
+                || self.j_max[j].is_nan()
+                || self.j_max[j] <= 0.0
             {
                 return Err(DecisionStatus::TrajectoryError);
             }
@@ -396,10 +400,12 @@ impl ReachPlanner {
             let (q, _, _) = self
                 .trajectory
                 .at_time(duration * k as f64 / TRAJECTORY_CHECKS as f64);
-            for j in 0..6 {
-                if q[j] < self.q_min[j] - 1e-9 || q[j] > self.q_max[j] + 1e-9 {
-                    return Err(DecisionStatus::TrajectoryError);
-                }
+            let outside = q
+                .iter()
+                .zip(self.q_min.iter().zip(&self.q_max))
+                .any(|(v, (lo, hi))| *v < lo - 1e-9 || *v > hi + 1e-9);
+            if outside {
+                return Err(DecisionStatus::TrajectoryError);
             }
         }
         Ok(duration)
@@ -407,7 +413,7 @@ impl ReachPlanner {
 
     /// Samples (t, q, dq, ddq) of the last computed trajectory every `dt` seconds (tools and
     /// tests; allocates).
-    pub fn trajectory_samples(&self, dt: f64) -> Vec<(f64, Vec<f64>, Vec<f64>, Vec<f64>)> {
+    pub fn trajectory_samples(&self, dt: f64) -> Vec<TrajectorySample> {
         let d = self.trajectory.get_duration();
         let n = (d / dt).ceil() as usize;
         (0..=n)

@@ -313,7 +313,8 @@ fn with_view<R>(
 
 fn validate_meta(f: &recording::RecordedFrame) -> Result<()> {
     let m = &f.meta;
-    if !(m.fx.is_finite() && m.fx > 0.0) || !(m.fy.is_finite() && m.fy > 0.0) {
+    let focal_ok = |f: f32| f.is_finite() && f > 0.0;
+    if !focal_ok(m.fx) || !focal_ok(m.fy) {
         bail!(
             "fx = {}, fy = {}: focal lengths must be finite and > 0",
             m.fx,
