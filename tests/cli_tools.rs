@@ -170,8 +170,12 @@ fn cluster_command_on_npy_files() {
 
 #[test]
 fn score_on_the_dynamo_grasp_sample() {
-    let sample = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/dynamo-grasp-samples/single");
+    let sample = shared_dir().join("data/dynamo-grasp-samples/single");
+    assert!(
+        sample.exists(),
+        "sample data missing at {} (set DYNAMO_SHARED_DIR)",
+        sample.display()
+    );
     for method in ["seal", "centroid"] {
         let v = json_of(&[
             "score",

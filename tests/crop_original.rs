@@ -8,13 +8,15 @@ use dynamo_crop::{crop_original, ImageView, MetresDepth};
 use dynamo_pipeline::frames::{boxed_zeroed, CropTensor};
 use std::path::PathBuf;
 
+mod common;
+
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
 #[test]
 fn original_mode_matches_the_reference_preprocessing() {
-    let sample = repo().join("../shared/data/dynamo-grasp-samples/single");
+    let sample = common::shared_dir().join("data/dynamo-grasp-samples/single");
     assert!(
         sample.exists(),
         "sample data missing at {} (the shared/ folder beside the checkout)",

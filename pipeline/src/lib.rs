@@ -13,6 +13,7 @@ pub mod frames;
 pub mod latency;
 pub mod rt;
 pub mod runtime;
+pub mod stats;
 pub mod transport;
 
 pub use dynamo_rt_config::STAGE_NAMES;

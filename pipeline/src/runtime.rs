@@ -75,6 +75,8 @@ pub struct StageSettings {
     pub require_rt: bool,
     /// End-to-end budget (recorded by the last stage), us.
     pub end_to_end_budget_us: u64,
+    /// Where per-second interval snapshots go (hlog writer, live stats); none = not kept.
+    pub intervals: Option<crate::stats::IntervalLink>,
 }
 
 /// Given to a stage's constructor: the node of its thread, to open side ports.
@@ -192,11 +194,26 @@ where
                 detail: format!("{e:?}"),
             })?;
     let cpu_start = crate::rt::thread_cpu_time_ns();
+    let mut intervals = settings
+        .intervals
+        .clone()
+        .map(|l| crate::stats::IntervalRecorder::new(l, now_ns()));
     if let Some(tx) = ready {
         let _ = tx.send(settings.id);
     }
 
     while !stop.load(Ordering::Relaxed) {
+        if let Some(rec) = &mut intervals {
+            let now = now_ns();
+            if rec.due(now) {
+                rec.flush(
+                    now,
+                    input.drops(),
+                    crate::rt::thread_cpu_time_ns() - cpu_start,
+                    false,
+                );
+            }
+        }
         match settings.cfg.poll {
             PollMode::Wait => {
                 let _ = waitset.wait_and_process_once_with_timeout(
@@ -249,17 +266,27 @@ where
         let published = output.send(out, header)?;
         count_allocations(&mut report, allocs_before);
         report.published += 1;
-        report.record(
-            leave - enter,
-            enter.saturating_sub(in_header.publish_time_ns),
-        );
+        let queueing_ns = enter.saturating_sub(in_header.publish_time_ns);
+        report.record(leave - enter, queueing_ns);
+        let mut e2e_sample = None;
         if is_last {
             let e2e_ns = published.saturating_sub(header.capture_time_ns);
+            let miss = e2e_ns > e2e.budget_us * 1000;
             e2e.latency.record_ns(e2e_ns);
-            if e2e_ns > e2e.budget_us * 1000 {
-                e2e.misses += 1;
-            }
+            e2e.misses += miss as u64;
+            e2e_sample = Some((e2e_ns, miss));
         }
+        if let Some(rec) = &mut intervals {
+            rec.record(leave - enter, queueing_ns, e2e_sample);
+        }
+    }
+    if let Some(rec) = &mut intervals {
+        rec.flush(
+            now_ns(),
+            input.drops(),
+            crate::rt::thread_cpu_time_ns() - cpu_start,
+            true,
+        );
     }
     report.drops = input.drops();
     report.cpu_time_ns = crate::rt::thread_cpu_time_ns() - cpu_start;
@@ -301,9 +328,24 @@ where
     if let Some(tx) = ready {
         let _ = tx.send(settings.id);
     }
+    let mut intervals = settings
+        .intervals
+        .clone()
+        .map(|l| crate::stats::IntervalRecorder::new(l, now_ns()));
     let mut next_tick = now_ns() + period_ns;
     let mut sequence = 0u64;
     while !stop.load(Ordering::Relaxed) && (max_frames == 0 || sequence < max_frames) {
+        if let Some(rec) = &mut intervals {
+            let now = now_ns();
+            if rec.due(now) {
+                rec.flush(
+                    now,
+                    report.loan_failures,
+                    crate::rt::thread_cpu_time_ns() - cpu_start,
+                    false,
+                );
+            }
+        }
         // Sleep in bounded slices so a stop request is seen promptly even at low rates.
         loop {
             let now = now_ns();
@@ -347,7 +389,18 @@ where
         count_allocations(&mut report, allocs_before);
         report.published += 1;
         report.record(leave - enter, enter.saturating_sub(tick));
+        if let Some(rec) = &mut intervals {
+            rec.record(leave - enter, enter.saturating_sub(tick), None);
+        }
         sequence += 1;
+    }
+    if let Some(rec) = &mut intervals {
+        rec.flush(
+            now_ns(),
+            report.loan_failures,
+            crate::rt::thread_cpu_time_ns() - cpu_start,
+            true,
+        );
     }
     report.cpu_time_ns = crate::rt::thread_cpu_time_ns() - cpu_start;
     Ok(StageOutcome {

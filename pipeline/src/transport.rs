@@ -44,6 +44,8 @@ pub enum Edge {
     Decision,
     /// robot bridge -> reach: [`RobotState`].
     RobotState,
+    /// every pipeline process -> monitors: [`crate::stats::StatsSample`], once a second.
+    Stats,
 }
 
 impl Edge {
@@ -56,6 +58,7 @@ impl Edge {
             Edge::Candidates => "candidates",
             Edge::Decision => "decision",
             Edge::RobotState => "robot_state",
+            Edge::Stats => "stats",
         }
     }
 }
@@ -96,6 +99,13 @@ pub fn edge_qos(edge: Edge) -> EdgeQos {
             subscriber_borrowed: 2,
             max_subscribers: 8,
             max_publishers: 2,
+        },
+        // One publisher per pipeline process (up to one per stage in process mode).
+        Edge::Stats => EdgeQos {
+            subscriber_buffer: 8,
+            subscriber_borrowed: 2,
+            max_subscribers: 8,
+            max_publishers: 8,
         },
         _ => EdgeQos {
             subscriber_buffer: 4,
@@ -144,6 +154,12 @@ impl EdgePayload for GraspDecision {
         if DecisionStatus::from_code(self.status).is_none() {
             return Err(RejectReason::CorruptSample);
         }
+        Ok(())
+    }
+}
+impl EdgePayload for crate::stats::StatsSample {
+    const EDGE: Edge = Edge::Stats;
+    fn validate(&self) -> Result<(), RejectReason> {
         Ok(())
     }
 }

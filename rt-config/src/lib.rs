@@ -437,8 +437,26 @@ impl Default for ReachConfig {
 
 impl Config {
     /// Parse a TOML text (unknown keys rejected) without validating values.
+    ///
+    /// The text is merged key by key over the built-in defaults, so a table that names one
+    /// key (`[stages.infer] core = 1`) keeps every other key of that stage at its default
+    /// (not at the generic `StageConfig` default).
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let parse_err = |e: &dyn std::fmt::Display| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        };
+        let user: toml::Table = toml::from_str(text).map_err(|e| parse_err(&e))?;
+        Self::from_table(user, origin)
+    }
+
+    /// Deserialize a TOML table merged over the built-in defaults.
+    pub fn from_table(user: toml::Table, origin: &str) -> Result<Self, ConfigError> {
+        let mut merged: toml::Table =
+            toml::from_str(&Config::default().to_toml()).expect("defaults serialise to a table");
+        merge_tables(&mut merged, user);
+        let text = toml::to_string(&merged).expect("merged table serialises");
+        toml::from_str(&text).map_err(|e| ConfigError::Parse {
             path: origin.to_string(),
             message: e.to_string().trim_end().to_string(),
         })
@@ -736,6 +754,18 @@ impl Config {
     }
 }
 
+/// Overlay `top` onto `base`: tables merge recursively, other values replace.
+pub fn merge_tables(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge_tables(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 fn finite3(key: &str, v: &[f64; 3]) -> Result<(), ConfigError> {
     if v.iter().all(|x| x.is_finite()) {
         Ok(())
@@ -796,6 +826,17 @@ mod tests {
         assert!(e.contains("pipeline.prefix"), "{e}");
         let e = err_text("[pipeline]\ncell = \"\"\n");
         assert!(e.contains("pipeline.cell"), "{e}");
+    }
+
+    #[test]
+    fn one_key_of_a_stage_keeps_that_stages_other_defaults() {
+        let cfg = Config::from_toml_str("[stages.infer]\ncore = 1\n", "t").unwrap();
+        assert_eq!(cfg.stages.infer.core, Some(1));
+        assert_eq!(
+            cfg.stages.infer.budget_us,
+            Config::default().stages.infer.budget_us
+        );
+        assert_ne!(cfg.stages.infer.budget_us, StageConfig::default().budget_us);
     }
 
     #[test]

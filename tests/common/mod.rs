@@ -157,6 +157,15 @@ impl Drop for Guard {
     }
 }
 
+/// The shared data folder: `DYNAMO_SHARED_DIR`, else `shared/` beside the checkout (where CI
+/// puts it).
+pub fn shared_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("DYNAMO_SHARED_DIR") {
+        return PathBuf::from(d);
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
+}
+
 /// Settings that keep debug-build tests quick: few, small pre-rendered scenes.
 pub fn quick_scene_args() -> Vec<String> {
     vec!["--set".into(), "camera.scene_count=2".into()]

@@ -1,6 +1,7 @@
 //! Starting stages: all five as pinned threads in one process (`dynamo run`), or one stage as
 //! its own process (`dynamo stage NAME`). Both talk over the same iceoryx2 services.
 
+use crate::monitor::run_monitor;
 use crate::report::{DecisionTally, RunReport};
 use anyhow::{anyhow, Context, Result};
 use dynamo_capture::recording::MetaOverrides;
@@ -10,9 +11,11 @@ use dynamo_crop::CropStage;
 use dynamo_infer::InferStage;
 use dynamo_pipeline::frames::{GraspDecision, StageId};
 use dynamo_pipeline::runtime::{run_source, run_stage, StageOutcome, StageSettings, STOP_POLL};
+use dynamo_pipeline::stats::{interval_channels, IntervalLink};
 use dynamo_pipeline::transport::Transport;
 use dynamo_reach::ReachStage;
 use dynamo_rt_config::{CameraSource, Config};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{channel, Sender};
 use std::sync::Arc;
@@ -20,6 +23,10 @@ use std::time::{Duration, Instant};
 
 /// How long `--frames N` waits for the last decision after the last frame was sent.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
+/// On a stop request: longest drain of the frames in flight (keeps "stops within 1 s").
+const DRAIN_ON_STOP: Duration = Duration::from_millis(600);
+/// On a stop request: the pipeline is drained once no decision came for this long.
+const QUIESCENT: Duration = Duration::from_millis(150);
 
 /// SIGINT and SIGTERM set this flag (installed before any stage starts).
 pub fn install_signal_flag() -> Result<Arc<AtomicBool>> {
@@ -30,7 +37,7 @@ pub fn install_signal_flag() -> Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
-fn settings(cfg: &Config, id: StageId) -> StageSettings {
+fn settings(cfg: &Config, id: StageId, intervals: Option<IntervalLink>) -> StageSettings {
     StageSettings {
         id,
         cfg: cfg
@@ -40,6 +47,7 @@ fn settings(cfg: &Config, id: StageId) -> StageSettings {
             .clone(),
         require_rt: cfg.pipeline.require_rt,
         end_to_end_budget_us: cfg.pipeline.end_to_end_budget_us,
+        intervals,
     }
 }
 
@@ -51,8 +59,9 @@ pub fn run_one_stage(
     max_frames: u64,
     stop: &AtomicBool,
     ready: Option<Sender<StageId>>,
+    intervals: Option<IntervalLink>,
 ) -> Result<StageOutcome> {
-    let s = settings(cfg, id);
+    let s = settings(cfg, id, intervals);
     let outcome = match id {
         StageId::Capture => match cfg.camera.source {
             CameraSource::Synthetic => run_source(transport, &s, cfg.pipeline.camera_rate_hz, max_frames, stop, ready, |_| {
@@ -80,7 +89,31 @@ pub fn run_one_stage(
 }
 
 /// `dynamo run`: every stage as a thread of this process; returns the run's report.
-pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Result<RunReport> {
+pub fn run_pipeline(
+    cfg: &Config,
+    max_frames: u64,
+    stop: Arc<AtomicBool>,
+    hlog_dir: Option<PathBuf>,
+) -> Result<RunReport> {
+    run_pipeline_inner(cfg, max_frames, None, stop, hlog_dir)
+}
+
+/// `dynamo hil`: the pipeline for a fixed time (frames until then, then drain and report).
+pub fn run_pipeline_for(
+    cfg: &Config,
+    duration: Duration,
+    stop: Arc<AtomicBool>,
+) -> Result<RunReport> {
+    run_pipeline_inner(cfg, 0, Some(duration), stop, None)
+}
+
+fn run_pipeline_inner(
+    cfg: &Config,
+    max_frames: u64,
+    run_for: Option<Duration>,
+    stop: Arc<AtomicBool>,
+    hlog_dir: Option<PathBuf>,
+) -> Result<RunReport> {
     if cfg.pipeline.mlockall {
         if let Err(e) = dynamo_pipeline::rt::lock_all_memory() {
             if cfg.pipeline.require_rt {
@@ -105,15 +138,56 @@ pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Res
     let node = transport.node(&format!("dynamo_run_{}", std::process::id()))?;
     let decisions = transport.subscriber::<GraspDecision>(&node)?;
     let stage_stop = Arc::new(AtomicBool::new(false));
+    let capture_stop = Arc::new(AtomicBool::new(false));
+    // Per-second interval snapshots -> hlog files and the live stats service.
+    let budgets: Vec<(StageId, u64)> = order
+        .iter()
+        .map(|id| {
+            (
+                *id,
+                cfg.stages.get(id.name()).expect("stage settings").budget_us,
+            )
+        })
+        .collect();
+    let (hub, links) = interval_channels(&budgets);
+    let monitor = {
+        let (transport, stop, ids, e2e) = (
+            transport.clone(),
+            Arc::clone(&stage_stop),
+            order.clone(),
+            cfg.pipeline.end_to_end_budget_us,
+        );
+        std::thread::Builder::new()
+            .name("dynamo-monitor".into())
+            .spawn(move || run_monitor(&transport, hub, ids, e2e, hlog_dir, stop))
+            .context("spawning the monitor thread")?
+    };
+    let mut links = links.into_iter();
     let mut handles = Vec::new();
     let started = Instant::now();
     for id in order {
+        let link = links.next();
         let (tx, rx) = channel();
-        let (cfg, transport, thread_stop) =
-            (Arc::clone(&cfg), transport.clone(), Arc::clone(&stage_stop));
+        // The capture stage stops first (its own flag), so frames in flight can drain.
+        let flag = if id == StageId::Capture {
+            &capture_stop
+        } else {
+            &stage_stop
+        };
+        let (cfg, transport, thread_stop) = (Arc::clone(&cfg), transport.clone(), Arc::clone(flag));
         let h = std::thread::Builder::new()
             .name(format!("dynamo-{}", id.name()))
-            .spawn(move || run_one_stage(&cfg, &transport, id, max_frames, &thread_stop, Some(tx)))
+            .spawn(move || {
+                run_one_stage(
+                    &cfg,
+                    &transport,
+                    id,
+                    max_frames,
+                    &thread_stop,
+                    Some(tx),
+                    link,
+                )
+            })
             .context("spawning a stage thread")?;
         // Wait until its ports exist (or it failed at start-up).
         loop {
@@ -121,6 +195,7 @@ pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Res
                 Ok(_) => break,
                 Err(_) if h.is_finished() => {
                     stage_stop.store(true, Ordering::Relaxed);
+                    capture_stop.store(true, Ordering::Relaxed);
                     let err = h
                         .join()
                         .map_err(|_| anyhow!("stage {} panicked", id.name()))?
@@ -139,22 +214,40 @@ pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Res
         handles.push((id, h));
     }
     let startup_s = started.elapsed().as_secs_f64();
-    let mut tally = DecisionTally::default();
+    let mut tally = DecisionTally::new(cfg.pipeline.end_to_end_budget_us);
+    let frames_start = Instant::now();
     let capture_idx = handles.iter().position(|(id, _)| *id == StageId::Capture);
     let mut capture_done_at: Option<Instant> = None;
-    while !stop.load(Ordering::Relaxed) {
-        decisions.wait(STOP_POLL);
+    // Stopping (signal or --duration): the capture stops first, then the frames in flight
+    // drain until no decision came for QUIESCENT, at most DRAIN_ON_STOP, so every produced
+    // frame ends up decided or counted as dropped.
+    let mut draining_since: Option<Instant> = None;
+    let mut last_decision_at = Instant::now();
+    loop {
+        decisions.wait(STOP_POLL.min(QUIESCENT));
         while let Some(s) = decisions.next()? {
             tally.observe(s.user_header(), s.payload());
+            last_decision_at = Instant::now();
         }
-        if let Some(i) = capture_idx {
-            if handles[i].1.is_finished() {
-                let done = *capture_done_at.get_or_insert_with(Instant::now);
-                let last = max_frames.saturating_sub(1);
-                let all_in = max_frames > 0 && tally.last_sequence == Some(last);
-                if all_in || done.elapsed() > DRAIN_TIMEOUT {
-                    break;
-                }
+        let capture_finished = capture_idx.is_none_or(|i| handles[i].1.is_finished());
+        if let Some(since) = draining_since {
+            let quiet = last_decision_at.elapsed() >= QUIESCENT;
+            if (capture_finished && quiet) || since.elapsed() >= DRAIN_ON_STOP {
+                break;
+            }
+            continue;
+        }
+        if stop.load(Ordering::Relaxed) || run_for.is_some_and(|d| frames_start.elapsed() >= d) {
+            capture_stop.store(true, Ordering::Relaxed);
+            draining_since = Some(Instant::now());
+            continue;
+        }
+        if capture_idx.is_some() && capture_finished {
+            let done = *capture_done_at.get_or_insert_with(Instant::now);
+            let last = max_frames.saturating_sub(1);
+            let all_in = max_frames > 0 && tally.last_sequence == Some(last);
+            if all_in || done.elapsed() > DRAIN_TIMEOUT {
+                break;
             }
         }
         if handles
@@ -164,6 +257,7 @@ pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Res
             break; // a stage failed: stop the rest and report
         }
     }
+    capture_stop.store(true, Ordering::Relaxed);
     stage_stop.store(true, Ordering::Relaxed);
     // Collect the last decisions that were already in flight.
     while let Some(s) = decisions.next()? {
@@ -178,6 +272,11 @@ pub fn run_pipeline(cfg: &Config, max_frames: u64, stop: Arc<AtomicBool>) -> Res
             Ok(Err(e)) => errors.push(e.to_string()),
             Err(_) => errors.push(format!("stage {} panicked", id.name())),
         }
+    }
+    match monitor.join() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => errors.push(format!("monitor: {e:#}")),
+        Err(_) => errors.push("monitor thread panicked".into()),
     }
     outcomes.sort_by_key(|o| StageId::from_name(o.report.name).map(|s| s as usize));
     Ok(RunReport::new(&cfg, outcomes, tally, errors, startup_s))

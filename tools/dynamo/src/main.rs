@@ -2,8 +2,12 @@
 
 mod alloc_count;
 mod camera_tools;
+mod hil;
 mod launch;
+mod monitor;
 mod report;
+mod report_cmd;
+mod svg;
 mod tools;
 
 use anyhow::Result;
@@ -54,6 +58,9 @@ enum Command {
         /// Print the report as one JSON object on stdout.
         #[arg(long)]
         json: bool,
+        /// Write HdrHistogram interval logs (one interval per second) into this directory.
+        #[arg(long)]
+        hlog: Option<PathBuf>,
     },
     /// Run one stage as its own process (capture, crop, infer, cluster, reach).
     Stage {
@@ -114,6 +121,10 @@ enum Command {
     Replay(camera_tools::ReplayArgs),
     /// Write the frames of the live camera service into a recording directory.
     Record(camera_tools::RecordArgs),
+    /// Percentile tables and plots from `dynamo run --hlog` interval logs (A/B with --vs).
+    Report(report_cmd::ReportArgs),
+    /// Hardware-in-the-loop run: camera and UR emulators (or external), deadline checks.
+    Hil(hil::HilArgs),
 }
 
 #[derive(Subcommand)]
@@ -177,7 +188,7 @@ pub fn load_config(args: &ConfigArgs) -> Result<Config, ConfigError> {
     for s in &args.sets {
         apply_set(&mut doc, s)?;
     }
-    let cfg = Config::from_toml_str(&toml::to_string(&doc).expect("table serialises"), &origin)?;
+    let cfg = Config::from_table(doc, &origin)?;
     cfg.validate()?;
     Ok(cfg)
 }
@@ -207,13 +218,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
             config,
             frames,
             json,
+            hlog,
         } => {
             let cfg = match config_or_exit(&config) {
                 Ok(c) => c,
                 Err(code) => return Ok(code),
             };
             let stop = launch::install_signal_flag()?;
-            let report = launch::run_pipeline(&cfg, frames, stop)?;
+            let report = launch::run_pipeline(&cfg, frames, stop, hlog)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -241,7 +253,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             };
             let stop = launch::install_signal_flag()?;
             let transport = dynamo_pipeline::transport::Transport::from_config(&cfg)?;
-            let outcome = launch::run_one_stage(&cfg, &transport, id, frames, &stop, None)?;
+            let outcome = launch::run_one_stage(&cfg, &transport, id, frames, &stop, None, None)?;
             let report = report::RunReport::new(
                 &cfg,
                 vec![outcome],
@@ -288,5 +300,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Score(a) => tools::score(a),
         Command::Replay(a) => camera_tools::replay(a),
         Command::Record(a) => camera_tools::record(a),
+        Command::Report(a) => report_cmd::report(a),
+        Command::Hil(a) => hil::hil(a),
     }
 }

@@ -25,12 +25,28 @@ pub struct DecisionTally {
     pub monitor_drops: u64,
     /// Decisions with a trajectory: sum of durations (for the mean).
     pub trajectory_s_sum: f64,
+    /// End-to-end budget, ns (0 = no deadline check).
+    pub budget_ns: u64,
+    /// Decisions received after capture time + budget.
+    pub late: u64,
 }
 
 impl DecisionTally {
+    /// A tally checking each decision against capture time + `budget_us` on receipt.
+    pub fn new(budget_us: u64) -> Self {
+        Self {
+            budget_ns: budget_us * 1000,
+            ..Default::default()
+        }
+    }
+
     /// Count one decision.
     pub fn observe(&mut self, h: &FrameHeader, d: &GraspDecision) {
         self.decisions += 1;
+        if self.budget_ns > 0 && dynamo_pipeline::rt::now_ns() > h.capture_time_ns + self.budget_ns
+        {
+            self.late += 1;
+        }
         let status = DecisionStatus::from_code(d.status).map_or("invalid_status", |s| s.name());
         *self.by_status.entry(status).or_default() += 1;
         if d.status == DecisionStatus::Rejected as u32 {
@@ -111,6 +127,8 @@ pub struct RunReport {
     pub frames: Accounting,
     /// Mean trajectory duration of grasp decisions, s.
     pub mean_trajectory_s: f64,
+    /// Decisions that reached the run's decision monitor after their deadline.
+    pub late_decisions: u64,
     /// Start-up time (threads, ports, rendering ahead), s.
     pub startup_s: f64,
     /// Warnings (RT privileges).
@@ -174,6 +192,7 @@ impl RunReport {
             },
             decisions: tally.by_status,
             rejects: tally.by_reason,
+            late_decisions: tally.late,
             mean_trajectory_s: if grasps > 0 {
                 tally.trajectory_s_sum / grasps as f64
             } else {

@@ -1,0 +1,72 @@
+//! `dynamo hil`: passes when every decision meets its deadline and every frame is accounted
+//! for; fails, naming the stage, when a stage is artificially slowed past the deadline.
+//! (The deadline here is generous so the test checks the harness, not this VM's timing; the
+//! 30 Hz / 33 ms run is reported from `dynamo hil --duration 60`.)
+
+mod common;
+
+use common::*;
+
+fn hil(extra: &[&str]) -> (bool, serde_json::Value) {
+    let iso = Isolation::new("hil");
+    let mut args: Vec<String> = ["hil", "--duration", "3", "--json"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    args.extend(iso.args());
+    args.extend(quick_scene_args());
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let out = dynamo().args(&args).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{e}: {} {}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    let left = iso.leftover_files();
+    iso.remove_global_segment();
+    assert!(left.is_empty(), "{left:?}");
+    (out.status.success(), v)
+}
+
+#[test]
+fn hil_passes_with_a_generous_deadline() {
+    let (ok, v) = hil(&["--set", "pipeline.end_to_end_budget_us=500000"]);
+    assert!(ok, "{v}");
+    assert_eq!(v["passed"], true);
+    let c = &v["controller"];
+    assert!(c["cycles"].as_u64().unwrap() > 1000, "500 Hz for 3 s: {c}");
+    assert!(c["decisions"].as_u64().unwrap() > 30, "{c}");
+    assert_eq!(c["late"], 0);
+    assert_eq!(
+        v["run"]["frames"]["unaccounted"], 0,
+        "{}",
+        v["run"]["frames"]
+    );
+}
+
+#[test]
+fn hil_fails_naming_the_slow_stage() {
+    let (ok, v) = hil(&[
+        "--set",
+        "pipeline.end_to_end_budget_us=100000",
+        "--set",
+        "stages.cluster.inject_delay_us=150000",
+    ]);
+    assert!(!ok, "{v}");
+    assert_eq!(v["passed"], false);
+    let failures = v["failures"].as_array().unwrap();
+    let msg = failures
+        .iter()
+        .map(|f| f.as_str().unwrap())
+        .collect::<Vec<_>>()
+        .join("; ");
+    assert!(msg.contains("deadline missed"), "{msg}");
+    assert!(msg.contains("stage cluster"), "{msg}");
+    assert_eq!(
+        v["run"]["frames"]["unaccounted"], 0,
+        "frames are still accounted: {}",
+        v["run"]["frames"]
+    );
+}

@@ -1,0 +1,269 @@
+//! `dynamo hil`: hardware-in-the-loop harness. A camera emulator (the capture stage at the
+//! camera rate with real timestamps, or an external driver), the pipeline, and a UR
+//! controller emulator that publishes the joint state at 500 Hz, consumes decisions and
+//! checks each against its deadline, counted in 2 ms control cycles:
+//!
+//! deadline = capture time + end-to-end budget; a decision is usable at the first control
+//! cycle at or after its arrival; it is late if that cycle starts after the deadline.
+//!
+//! The run passes when no decision was late and every produced frame was decided or counted
+//! as dropped; otherwise it exits 1 and names the stages that went over their budgets.
+
+use crate::launch::{install_signal_flag, run_pipeline_for};
+use crate::report::RunReport;
+use crate::{load_config, ConfigArgs};
+use anyhow::{anyhow, bail, Result};
+use clap::Args;
+use dynamo_pipeline::frames::{GraspDecision, RobotState};
+use dynamo_pipeline::rt::{now_ns, sleep_until_ns};
+use dynamo_pipeline::transport::Transport;
+use dynamo_rt_config::{CameraSource, Config};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// UR e-Series RTDE control cycle, ns (500 Hz).
+pub const CONTROL_CYCLE_NS: u64 = 2_000_000;
+
+/// `dynamo hil`
+#[derive(Args)]
+pub struct HilArgs {
+    /// Camera: `synthetic`, `replay` (with --replay DIR) or `external` (a driver publishes).
+    #[arg(long, default_value = "synthetic")]
+    camera: String,
+    /// Recording for `--camera replay`.
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    /// Robot: `emulator` (built in, 500 Hz) or `external` (a bridge publishes robot_state and
+    /// consumes decisions; deadlines are then checked at the pipeline's decision monitor).
+    #[arg(long, default_value = "emulator")]
+    robot: String,
+    /// Test duration, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    duration: f64,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+/// What the controller emulator saw.
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct ControllerTally {
+    /// Control cycles run.
+    pub cycles: u64,
+    /// Cycles that started more than one cycle late (the emulator's own scheduling jitter).
+    pub overrun_cycles: u64,
+    /// Decisions consumed.
+    pub decisions: u64,
+    /// Decisions usable only after their deadline.
+    pub late: u64,
+    /// Worst lateness, control cycles.
+    pub worst_late_cycles: u64,
+    /// Decisions lost on the decision edge before the controller read them.
+    pub drops: u64,
+    /// Robot-state samples published.
+    pub states_published: u64,
+}
+
+/// The UR controller emulator loop (500 Hz) until `stop`.
+pub fn run_controller(
+    transport: &Transport,
+    cfg: &Config,
+    stop: &AtomicBool,
+    ready: std::sync::mpsc::Sender<()>,
+) -> Result<ControllerTally> {
+    let node = transport.node(&format!("dynamo_ur_emulator_{}", std::process::id()))?;
+    let mut state_pub = transport.publisher::<RobotState>(&node)?;
+    let decisions = transport.subscriber::<GraspDecision>(&node)?;
+    let budget_ns = cfg.pipeline.end_to_end_budget_us * 1000;
+    let mut t = ControllerTally::default();
+    let q = cfg.robot.home_pose_rad;
+    let _ = ready.send(());
+    let mut next = now_ns();
+    while !stop.load(Ordering::Relaxed) {
+        sleep_until_ns(next);
+        let cycle_start = now_ns();
+        if cycle_start > next + CONTROL_CYCLE_NS {
+            t.overrun_cycles += 1;
+        }
+        // Publish the joint state of this cycle (the arm rests at its home pose).
+        if let Ok(mut s) = state_pub.loan() {
+            *s.payload_mut() = RobotState {
+                sequence: t.cycles,
+                time_ns: cycle_start,
+                positions_rad: q,
+                velocities_rad_s: [0.0; 6],
+                accelerations_rad_s2: [0.0; 6],
+            };
+            let _ = state_pub.send(s, Default::default());
+            t.states_published += 1;
+        }
+        // Consume every decision that arrived since the last cycle.
+        while let Some(d) = decisions.next()? {
+            t.decisions += 1;
+            let deadline = d.user_header().capture_time_ns + budget_ns;
+            if cycle_start > deadline {
+                t.late += 1;
+                t.worst_late_cycles = t
+                    .worst_late_cycles
+                    .max((cycle_start - deadline).div_ceil(CONTROL_CYCLE_NS));
+            }
+        }
+        t.cycles += 1;
+        next += CONTROL_CYCLE_NS;
+        if next < cycle_start {
+            next = cycle_start + CONTROL_CYCLE_NS; // fell behind: skip, do not burst
+        }
+    }
+    t.drops = decisions.drops();
+    Ok(t)
+}
+
+/// The HIL verdict.
+#[derive(Debug, Serialize)]
+pub struct HilSummary {
+    /// Pass / fail.
+    pub passed: bool,
+    /// Why it failed (empty when it passed).
+    pub failures: Vec<String>,
+    /// Controller emulator tally (none with an external robot).
+    pub controller: Option<ControllerTally>,
+    /// The pipeline's own report.
+    pub run: RunReport,
+}
+
+fn verdict(report: &RunReport, controller: Option<&ControllerTally>) -> Vec<String> {
+    let mut f = Vec::new();
+    let late = controller.map_or(report.late_decisions, |c| c.late);
+    let decided = controller.map_or(report.frames.decided, |c| c.decisions);
+    if late > 0 {
+        let worst = controller.map_or(String::new(), |c| {
+            format!(", worst {} control cycles late", c.worst_late_cycles)
+        });
+        let mut msg = format!("deadline missed for {late} of {decided} decisions{worst}");
+        let mut over: Vec<String> = report
+            .stages
+            .iter()
+            .filter(|s| s.misses > 0)
+            .map(|s| {
+                format!(
+                    "stage {} exceeded its {} us budget in {} frames (p99 {:.0} us)",
+                    s.name, s.budget_us, s.misses, s.processing.p99_us
+                )
+            })
+            .collect();
+        if over.is_empty() {
+            // No stage over budget: name the one with the largest share of the latency.
+            if let Some(s) = report.stages.iter().max_by(|a, b| {
+                (a.processing.p99_us / a.budget_us as f64)
+                    .total_cmp(&(b.processing.p99_us / b.budget_us as f64))
+            }) {
+                over.push(format!(
+                    "no stage over budget; closest: stage {} at p99 {:.0} us of {} us",
+                    s.name, s.processing.p99_us, s.budget_us
+                ));
+            }
+        }
+        msg.push_str(": ");
+        msg.push_str(&over.join("; "));
+        f.push(msg);
+    }
+    if let Some(u) = report.frames.unaccounted {
+        if u != 0 {
+            f.push(format!("{u} frame(s) lost without being counted"));
+        }
+    }
+    if report.frames.decided == 0 {
+        f.push("no decision at all".into());
+    }
+    for e in &report.errors {
+        f.push(format!("stage error: {e}"));
+    }
+    f
+}
+
+/// `dynamo hil`
+pub fn hil(a: HilArgs) -> Result<ExitCode> {
+    let mut cfg = load_config(&a.config).map_err(|e| anyhow!("invalid configuration: {e}"))?;
+    if !(a.duration.is_finite() && a.duration > 0.0) {
+        bail!("--duration {}: must be > 0 seconds", a.duration);
+    }
+    cfg.camera.source = match a.camera.as_str() {
+        "synthetic" => CameraSource::Synthetic,
+        "external" => CameraSource::External,
+        "replay" => {
+            let dir = a
+                .replay
+                .as_ref()
+                .ok_or_else(|| anyhow!("--camera replay needs --replay DIR"))?;
+            cfg.camera.replay_dir = dir.display().to_string();
+            CameraSource::Replay
+        }
+        other => bail!("--camera {other:?}: synthetic, replay or external"),
+    };
+    let emulate_robot = match a.robot.as_str() {
+        "emulator" => true,
+        "external" => false,
+        other => bail!("--robot {other:?}: emulator or external"),
+    };
+    cfg.robot.state_from_service = true;
+    cfg.validate()
+        .map_err(|e| anyhow!("invalid configuration: {e}"))?;
+    let stop = install_signal_flag()?;
+    let transport = Transport::from_config(&cfg)?;
+    let ctl_stop = Arc::new(AtomicBool::new(false));
+    let controller = if emulate_robot {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (transport, cfg2, s) = (transport.clone(), cfg.clone(), Arc::clone(&ctl_stop));
+        let h = std::thread::Builder::new()
+            .name("dynamo-ur-emulator".into())
+            .spawn(move || run_controller(&transport, &cfg2, &s, tx))?;
+        rx.recv_timeout(Duration::from_secs(10))
+            .map_err(|_| anyhow!("UR emulator did not start"))?;
+        Some(h)
+    } else {
+        None
+    };
+    let report = run_pipeline_for(&cfg, Duration::from_secs_f64(a.duration), stop);
+    ctl_stop.store(true, Ordering::Relaxed);
+    let tally = match controller {
+        Some(h) => Some(h.join().map_err(|_| anyhow!("UR emulator panicked"))??),
+        None => None,
+    };
+    let report = report?;
+    let failures = verdict(&report, tally.as_ref());
+    let summary = HilSummary {
+        passed: failures.is_empty(),
+        failures,
+        controller: tally,
+        run: report,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print!("{}", summary.run.table());
+        if let Some(c) = &summary.controller {
+            println!(
+                "controller: {} cycles at 500 Hz ({} overruns), {} decisions, {} late (worst {} cycles), {} lost on the decision edge",
+                c.cycles, c.overrun_cycles, c.decisions, c.late, c.worst_late_cycles, c.drops
+            );
+        }
+        if summary.passed {
+            println!("HIL PASSED: every decision met its deadline, every frame is accounted for");
+        } else {
+            for f in &summary.failures {
+                println!("HIL FAILED: {f}");
+            }
+        }
+    }
+    Ok(if summary.passed {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}
