@@ -66,7 +66,13 @@ pub fn read_run(dir: &Path) -> Result<BTreeMap<String, SeriesData>> {
             .into_owned();
         let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
         let mut total: Histogram<u64> =
-            Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("bounds");
+            // The range the pipeline records with, so merging never re-buckets a value.
+            Histogram::new_with_bounds(
+                dynamo_pipeline::latency::HIST_LOW_NS,
+                dynamo_pipeline::latency::HIST_HIGH_NS,
+                dynamo_pipeline::latency::HIST_SIGFIG,
+            )
+            .expect("bounds");
         let mut over_time = Vec::new();
         for entry in IntervalLogIterator::new(&bytes) {
             let entry = entry
