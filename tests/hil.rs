@@ -70,3 +70,73 @@ fn hil_fails_naming_the_slow_stage() {
         v["run"]["frames"]
     );
 }
+
+#[test]
+fn top_shows_every_stage_of_a_running_pipeline() {
+    let iso = Isolation::new("top");
+    let mut args = vec!["run".to_string()];
+    args.extend(iso.args());
+    args.extend(quick_scene_args());
+    let mut g = Guard::new(spawn(&args));
+    let mut top_args: Vec<String> = ["top", "--count", "4", "--plain"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    top_args.extend(iso.args());
+    let out = dynamo().args(&top_args).output().unwrap();
+    signal(g.child(), libc::SIGINT);
+    wait_exit(g.child(), std::time::Duration::from_secs(10), "dynamo run");
+    drop(g);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.rsplit("dynamo top").next().unwrap();
+    for stage in ["capture", "crop", "infer", "cluster", "reach", "end_to_end"] {
+        let line = last
+            .lines()
+            .find(|l| l.starts_with(stage))
+            .unwrap_or_else(|| panic!("no {stage} row: {text}"));
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        assert!(
+            fields.len() >= 9,
+            "{stage} row has no numbers after 4 refreshes: {line}"
+        );
+        let rate: f64 = fields[1].parse().unwrap();
+        assert!(rate > 1.0, "{stage} rate {rate}");
+    }
+    let left = iso.leftover_files();
+    iso.remove_global_segment();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn doctor_reports_and_fails_on_what_is_missing() {
+    let out = dynamo().args(["doctor", "--json"]).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let whats: Vec<&str> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["what"].as_str().unwrap())
+        .collect();
+    for w in [
+        "SCHED_FIFO",
+        "memory locking",
+        "CPUs",
+        "CPU isolation",
+        "/dev/shm",
+    ] {
+        assert!(
+            whats.iter().any(|x| x.contains(w)),
+            "no {w} check: {whats:?}"
+        );
+    }
+}

@@ -96,7 +96,7 @@ fn independent_hdrhistogram_reads_the_same_p99() {
         );
         // Each library's own p99: equal whenever 0.99 * count is an integer (no frame lost).
         let own = theirs["p99_us"].as_f64().unwrap();
-        if n % 100 == 0 {
+        if n.is_multiple_of(100) {
             assert_eq!(
                 a, own,
                 "{series}: p99 {a} (dynamo) vs {own} (hdrhistogram), {n} values"

@@ -2,6 +2,7 @@
 
 mod alloc_count;
 mod camera_tools;
+mod doctor;
 mod hil;
 mod launch;
 mod monitor;
@@ -9,6 +10,7 @@ mod report;
 mod report_cmd;
 mod svg;
 mod tools;
+mod top;
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
@@ -125,6 +127,10 @@ enum Command {
     Report(report_cmd::ReportArgs),
     /// Hardware-in-the-loop run: camera and UR emulators (or external), deadline checks.
     Hil(hil::HilArgs),
+    /// What this machine grants the configured pipeline (RT, memlock, CPUs, /dev/shm).
+    Doctor(doctor::DoctorArgs),
+    /// Live per-stage statistics of a running pipeline (refreshes in place).
+    Top(top::TopArgs),
 }
 
 #[derive(Subcommand)]
@@ -302,5 +308,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Record(a) => camera_tools::record(a),
         Command::Report(a) => report_cmd::report(a),
         Command::Hil(a) => hil::hil(a),
+        Command::Doctor(a) => doctor::doctor(a),
+        Command::Top(a) => top::top(a),
     }
 }

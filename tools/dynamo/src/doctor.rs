@@ -1,0 +1,236 @@
+//! `dynamo doctor`: what this machine grants the configured pipeline (RT priority, memory
+//! locking, CPUs and their isolation, shared memory) and what is missing.
+
+use crate::{load_config, ConfigArgs};
+use anyhow::{anyhow, Result};
+use clap::Args;
+use dynamo_pipeline::frames::*;
+use serde::Serialize;
+use std::process::ExitCode;
+
+/// `dynamo doctor`
+#[derive(Args)]
+pub struct DoctorArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One finding.
+#[derive(Debug, Serialize)]
+pub struct Check {
+    /// What was checked.
+    pub what: String,
+    /// What the machine has.
+    pub found: String,
+    /// "ok", "warn" (works, not real-time grade) or "missing" (the configuration needs it).
+    pub status: &'static str,
+    /// How to fix it.
+    pub hint: String,
+}
+
+fn read(path: &str) -> String {
+    std::fs::read_to_string(path)
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+fn rlimit(resource: libc::__rlimit_resource_t) -> (u64, u64) {
+    let mut r = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit writes into the struct we own.
+    unsafe { libc::getrlimit(resource, &mut r) };
+    (r.rlim_cur, r.rlim_max)
+}
+
+fn fmt_limit(v: u64) -> String {
+    if v == libc::RLIM_INFINITY {
+        "unlimited".into()
+    } else {
+        v.to_string()
+    }
+}
+
+/// Can this process give a thread SCHED_FIFO at `prio`? Tried on a scratch thread.
+fn fifo_allowed(prio: u8) -> bool {
+    std::thread::spawn(move || dynamo_pipeline::rt::set_fifo_priority(prio).is_ok())
+        .join()
+        .unwrap_or(false)
+}
+
+/// Shared memory the pipeline's services reserve, bytes (per publisher: every subscriber slot
+/// holds buffer + borrowed samples, plus the publisher's loans).
+fn shm_needed() -> u64 {
+    use dynamo_pipeline::transport::{edge_qos, Edge};
+    let edges: [(Edge, usize); 6] = [
+        (Edge::Camera, std::mem::size_of::<CameraFrame>()),
+        (Edge::Tensor, std::mem::size_of::<CropTensor>()),
+        (Edge::Affordance, std::mem::size_of::<AffordanceMaps>()),
+        (Edge::Candidates, std::mem::size_of::<GraspCandidates>()),
+        (Edge::Decision, std::mem::size_of::<GraspDecision>()),
+        (Edge::RobotState, std::mem::size_of::<RobotState>()),
+    ];
+    edges
+        .iter()
+        .map(|(e, size)| {
+            let q = edge_qos(*e);
+            let samples = q.max_subscribers * (q.subscriber_buffer + q.subscriber_borrowed) + 2;
+            (samples * (size + std::mem::size_of::<FrameHeader>() + 64)) as u64
+        })
+        .sum()
+}
+
+/// `dynamo doctor`
+pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
+    let cfg = load_config(&a.config).map_err(|e| anyhow!("invalid configuration: {e}"))?;
+    let mut checks = Vec::new();
+    let needs_rt = cfg.pipeline.require_rt;
+    let want_prio = cfg
+        .stages
+        .by_name()
+        .iter()
+        .map(|(_, s)| s.priority)
+        .max()
+        .unwrap_or(0);
+    let (rt_cur, rt_max) = rlimit(libc::RLIMIT_RTPRIO);
+    let fifo = fifo_allowed(want_prio.max(1));
+    checks.push(Check {
+        what: format!(
+            "SCHED_FIFO priority {} (highest configured: {want_prio})",
+            want_prio.max(1)
+        ),
+        found: format!(
+            "{} (RLIMIT_RTPRIO {}/{}, euid {})",
+            if fifo { "allowed" } else { "not allowed" },
+            fmt_limit(rt_cur),
+            fmt_limit(rt_max),
+            unsafe { libc::geteuid() }
+        ),
+        status: if fifo {
+            "ok"
+        } else if want_prio > 0 && needs_rt {
+            "missing"
+        } else {
+            "warn"
+        },
+        hint: "systemd: LimitRTPRIO=95 (tools/deploy/dynamo-rt.service), or CAP_SYS_NICE".into(),
+    });
+    let (ml_cur, ml_max) = rlimit(libc::RLIMIT_MEMLOCK);
+    let ml_ok =
+        ml_cur == libc::RLIM_INFINITY || ml_cur > 512 << 20 || unsafe { libc::geteuid() } == 0;
+    checks.push(Check {
+        what: "memory locking (mlockall)".into(),
+        found: format!("RLIMIT_MEMLOCK {}/{}", fmt_limit(ml_cur), fmt_limit(ml_max)),
+        status: if ml_ok {
+            "ok"
+        } else if cfg.pipeline.mlockall && needs_rt {
+            "missing"
+        } else {
+            "warn"
+        },
+        hint: "systemd: LimitMEMLOCK=infinity, and pipeline.mlockall = true".into(),
+    });
+    let cpus = dynamo_rt_config::available_cpus();
+    let pinned: Vec<String> = cfg
+        .stages
+        .by_name()
+        .iter()
+        .filter_map(|(n, s)| s.core.map(|c| format!("{n}->{c}")))
+        .collect();
+    checks.push(Check {
+        what: "CPUs".into(),
+        found: format!("{cpus} available (online {}); pinned stages: {}", read("/sys/devices/system/cpu/online"), if pinned.is_empty() { "none".to_string() } else { pinned.join(", ") }),
+        status: if cpus >= 4 { "ok" } else { "warn" },
+        hint: "one core per hot stage plus one for the OS is the real-time layout (5 stages: 6+ cores)".into(),
+    });
+    let isolated = read("/sys/devices/system/cpu/isolated");
+    let nohz = read("/sys/devices/system/cpu/nohz_full");
+    let cmdline = read("/proc/cmdline");
+    let rcu = cmdline
+        .split_whitespace()
+        .find(|w| w.starts_with("rcu_nocbs="))
+        .unwrap_or("")
+        .to_string();
+    checks.push(Check {
+        what: "CPU isolation (isolcpus, nohz_full, rcu_nocbs)".into(),
+        found: format!(
+            "isolated [{}], nohz_full [{}], {}",
+            isolated,
+            nohz,
+            if rcu.is_empty() {
+                "no rcu_nocbs".to_string()
+            } else {
+                rcu
+            }
+        ),
+        status: if isolated.is_empty() { "warn" } else { "ok" },
+        hint: "kernel command line: isolcpus=2-6 nohz_full=2-6 rcu_nocbs=2-6 (docs/deployment.md)"
+            .into(),
+    });
+    let rt_runtime = read("/proc/sys/kernel/sched_rt_runtime_us");
+    checks.push(Check {
+        what: "RT throttling (sched_rt_runtime_us)".into(),
+        found: if rt_runtime.is_empty() {
+            "unknown".into()
+        } else {
+            rt_runtime.clone()
+        },
+        status: if rt_runtime == "-1" || rt_runtime.is_empty() {
+            "ok"
+        } else {
+            "warn"
+        },
+        hint:
+            "busy-polling SCHED_FIFO stages are throttled to 95 % unless sched_rt_runtime_us = -1"
+                .into(),
+    });
+    let need = shm_needed();
+    // SAFETY: statvfs writes into the struct we own; the path is a valid C string.
+    let (shm_free, shm_total) = unsafe {
+        let mut s: libc::statvfs = std::mem::zeroed();
+        if libc::statvfs(c"/dev/shm".as_ptr(), &mut s) == 0 {
+            (s.f_bavail * s.f_frsize, s.f_blocks * s.f_frsize)
+        } else {
+            (0, 0)
+        }
+    };
+    checks.push(Check {
+        what: "/dev/shm".into(),
+        found: format!(
+            "{} MiB free of {} MiB; the pipeline reserves about {} MiB",
+            shm_free >> 20,
+            shm_total >> 20,
+            need >> 20
+        ),
+        status: if shm_free > need { "ok" } else { "missing" },
+        hint: "mount /dev/shm larger (tmpfs size=) or lower subscriber counts".into(),
+    });
+    let failing = checks.iter().any(|c| c.status == "missing");
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&checks)?);
+    } else {
+        for c in &checks {
+            println!("[{:<7}] {}: {}", c.status, c.what, c.found);
+            if c.status != "ok" {
+                println!("          fix: {}", c.hint);
+            }
+        }
+        println!(
+            "{}",
+            if failing {
+                "doctor: the configured pipeline needs something this machine does not grant"
+            } else {
+                "doctor: the configured pipeline can start here (warnings: not real-time grade)"
+            }
+        );
+    }
+    Ok(if failing {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}
