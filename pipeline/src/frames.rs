@@ -552,7 +552,8 @@ pub struct GraspDecision {
     pub candidate_index: i32,
     /// Candidates that were tried.
     pub candidates_tried: u32,
-    /// The chosen candidate (camera frame).
+    /// The chosen candidate (camera frame); for a reach failure, the best candidate tried
+    /// (with `candidate_index = -1`).
     pub candidate: GraspCandidate,
     /// TCP position at the grasp, base frame, metres.
     pub tcp_position_m: [f64; 3],

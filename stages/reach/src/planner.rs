@@ -208,6 +208,8 @@ impl ReachPlanner {
             }
         }
         out.status = first_failure.unwrap_or(DecisionStatus::NoCandidate) as u32;
+        // No grasp: report the best candidate, so the consumer sees what was not reachable.
+        out.candidate = candidates[0];
     }
 
     /// All checks for one candidate.

@@ -77,6 +77,20 @@ pub fn run_controller(
     stop: &AtomicBool,
     ready: std::sync::mpsc::Sender<()>,
 ) -> Result<ControllerTally> {
+    // The controller runs above every stage, as a robot controller would: with SCHED_FIFO
+    // stages it gets the next priority up (a warning if not permitted).
+    let top = cfg
+        .stages
+        .by_name()
+        .iter()
+        .map(|(_, s)| s.priority)
+        .max()
+        .unwrap_or(0);
+    if top > 0 {
+        if let Err(e) = dynamo_pipeline::rt::set_fifo_priority((top + 1).min(99)) {
+            eprintln!("warning: UR emulator: {e}");
+        }
+    }
     let node = transport.node(&format!("dynamo_ur_emulator_{}", std::process::id()))?;
     let mut state_pub = transport.publisher::<RobotState>(&node)?;
     let decisions = transport.subscriber::<GraspDecision>(&node)?;

@@ -116,7 +116,11 @@ impl Chart {
                 fmt_num(t)
             );
         }
-        for (t, label) in &self.x_ticks {
+        for (t, label) in self
+            .x_ticks
+            .iter()
+            .filter(|(t, _)| *t >= x0 - 1e-9 && *t <= x1 + 1e-9)
+        {
             let x = px(*t);
             let _ = write!(
                 s,
@@ -188,7 +192,9 @@ fn esc(t: &str) -> String {
 }
 
 fn fmt_num(v: f64) -> String {
-    if v >= 1000.0 {
+    if v == 0.0 {
+        "0".into()
+    } else if v >= 1000.0 {
         format!("{:.0}", v)
     } else if v >= 1.0 {
         format!("{:.1}", v)
