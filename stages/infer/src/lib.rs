@@ -5,12 +5,13 @@
 //!   nearest the target mask's centroid; the cluster stage's argmax picks it;
 //! - `seal` — the DexNet-3.0-style analytic seal quality S_deform at every target cell
 //!   ([`seal`]), with normals from [`dynamo_crop::normals::NormalMap`];
-//! - `model` — a learned ONNX model (tract); not part of this build yet, so selecting it fails
-//!   at start-up with a message saying so rather than running something else.
+//! - `model` — a learned ONNX model run with tract ([`onnx`]), validated at start-up
+//!   (`infer.model_path`); no trained model ships yet, so the default stays `seal`.
 //!
 //! All producers share one interface ([`Scorer::score`]) so tools (`dynamo score`, the
 //! benchmarks, the simulator) run exactly the code the pipeline runs.
 
+pub mod onnx;
 pub mod seal;
 
 use dynamo_crop::normals::NormalMap;
@@ -62,6 +63,7 @@ pub fn centroid_cell(t: &CropTensor) -> Option<usize> {
 /// An affordance producer with its preallocated state.
 pub struct Scorer {
     kind: ScorerKind,
+    model: Option<onnx::OnnxModel>,
     params: SealParams,
     normal_radius_m: f32,
     normals: NormalMap,
@@ -70,15 +72,15 @@ pub struct Scorer {
 impl Scorer {
     /// Build the configured scorer; fails (at start-up) for an unavailable backend.
     pub fn new(cfg: &InferConfig) -> Result<Self, PipelineError> {
-        if cfg.scorer == ScorerKind::Model {
-            return Err(PipelineError::Startup(format!(
-                "infer.scorer = \"model\" (model_path = {:?}): this build has no ONNX backend yet; \
-                 use scorer = \"seal\" or \"centroid\"",
-                cfg.model_path
-            )));
-        }
+        let model = match cfg.scorer {
+            ScorerKind::Model => Some(onnx::OnnxModel::load(std::path::Path::new(
+                &cfg.model_path,
+            ))?),
+            _ => None,
+        };
         Ok(Self {
             kind: cfg.scorer,
+            model,
             params: SealParams::from_config(cfg),
             normal_radius_m: cfg.normal_radius_m as f32,
             normals: NormalMap::new(),
@@ -110,7 +112,10 @@ impl Scorer {
                 self.normals.compute(t, self.normal_radius_m);
                 seal::seal_map(t, &self.normals, &self.params, map);
             }
-            ScorerKind::Model => return Err(RejectReason::InferenceFailed),
+            ScorerKind::Model => match &mut self.model {
+                Some(m) => m.run(t, out)?,
+                None => return Err(RejectReason::InferenceFailed),
+            },
         }
         Ok(())
     }

@@ -1,0 +1,184 @@
+//! A learned affordance model run with tract (pure Rust ONNX inference on the CPU).
+//!
+//! Start-up ([`OnnxModel::load`]) does every check before the first frame, so a bad file
+//! fails the pipeline at start-up with a message that names the problem:
+//! missing or unreadable file, not an ONNX protobuf (or truncated), more or fewer than one
+//! input or output, an input declared with another shape than 1x4x256x256 or a non-float type,
+//! an output that is not 1x1x256x256 (affordance) or 1x3x256x256 (affordance, roll, pitch).
+//! Then the model is optimised for the fixed input, one state is spawned and two warm-up runs
+//! are made.
+//!
+//! Per frame: the tensor's 4x256x256 floats are copied into tract's preallocated input (tract
+//! takes its inputs as owned tensors), the plan runs, and the output maps are copied into the
+//! loaned affordance sample. tract allocates inside a run (its intermediate tensors); the
+//! stage's `allocs/f` column reports how many.
+
+use dynamo_pipeline::frames::{
+    AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS, MAX_MAPS, TENSOR_CHANNELS,
+};
+use dynamo_pipeline::PipelineError;
+use std::path::Path;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_hir::infer::Factoid;
+
+/// A loaded, validated, warmed-up model.
+pub struct OnnxModel {
+    state: TypedSimpleState,
+    maps: usize,
+    input_name: String,
+    output_name: String,
+}
+
+fn startup(path: &Path, what: impl std::fmt::Display) -> PipelineError {
+    PipelineError::Startup(format!("model {}: {what}", path.display()))
+}
+
+fn shape_of(f: &InferenceFact) -> Option<Vec<usize>> {
+    f.shape
+        .as_concrete_finite()
+        .ok()
+        .flatten()
+        .map(|s| s.to_vec())
+}
+
+impl OnnxModel {
+    /// Load and validate an ONNX file (see the module docs for every check).
+    pub fn load(path: &Path) -> Result<Self, PipelineError> {
+        let bytes =
+            std::fs::read(path).map_err(|e| startup(path, format!("cannot read the file: {e}")))?;
+        if bytes.is_empty() {
+            return Err(startup(path, "the file is empty"));
+        }
+        let mut model = tract_onnx::onnx()
+            .model_for_read(&mut bytes.as_slice())
+            .map_err(|e| {
+                startup(
+                    path,
+                    format!("not a readable ONNX model (corrupt or truncated?): {e}"),
+                )
+            })?;
+        let inputs = model.input_outlets().map_err(|e| startup(path, e))?.len();
+        let outputs = model.output_outlets().map_err(|e| startup(path, e))?.len();
+        if inputs != 1 {
+            return Err(startup(
+                path,
+                format!("has {inputs} inputs; expected one (1x4x256x256 float32)"),
+            ));
+        }
+        if outputs != 1 {
+            return Err(startup(
+                path,
+                format!("has {outputs} outputs; expected one (1x1x256x256 or 1x3x256x256)"),
+            ));
+        }
+        let input_name = model
+            .node(model.input_outlets().map_err(|e| startup(path, e))?[0].node)
+            .name
+            .clone();
+        let output_name = model
+            .node(model.output_outlets().map_err(|e| startup(path, e))?[0].node)
+            .name
+            .clone();
+        let want_in = [1usize, TENSOR_CHANNELS, GRID, GRID];
+        {
+            let f = model.input_fact(0).map_err(|e| startup(path, e))?;
+            if let Some(s) = shape_of(f) {
+                if s != want_in {
+                    return Err(startup(path, format!("input '{input_name}' has shape {s:?}; expected {want_in:?} (x, y, z, mask)")));
+                }
+            }
+            if let Some(dt) = f.datum_type.concretize() {
+                if dt != f32::datum_type() {
+                    return Err(startup(
+                        path,
+                        format!("input '{input_name}' has type {dt:?}; expected float32"),
+                    ));
+                }
+            }
+        }
+        model
+            .set_input_fact(0, f32::fact(want_in).into())
+            .map_err(|e| startup(path, e))?;
+        let typed = model.into_typed().map_err(|e| {
+            startup(
+                path,
+                format!("cannot be typed for a 1x4x256x256 float32 input: {e}"),
+            )
+        })?;
+        let out_fact = typed.output_fact(0).map_err(|e| startup(path, e))?.clone();
+        let out_shape: Option<Vec<usize>> = out_fact.shape.as_concrete().map(|s| s.to_vec());
+        let maps = match out_shape.as_deref() {
+            Some([1, m, h, w]) if (*m == 1 || *m == 3) && *h == GRID && *w == GRID => *m,
+            other => {
+                let shape =
+                    other.map_or_else(|| format!("{:?}", out_fact.shape), |s| format!("{s:?}"));
+                return Err(startup(
+                    path,
+                    format!("output '{output_name}' has shape {shape}; expected [1, 1, 256, 256] (affordance) or [1, 3, 256, 256] (affordance, roll, pitch)"),
+                ));
+            }
+        };
+        if out_fact.datum_type != f32::datum_type() {
+            return Err(startup(
+                path,
+                format!(
+                    "output '{output_name}' has type {:?}; expected float32",
+                    out_fact.datum_type
+                ),
+            ));
+        }
+        let plan = typed
+            .into_optimized()
+            .map_err(|e| startup(path, format!("optimisation failed: {e}")))?
+            .into_runnable()
+            .map_err(|e| startup(path, format!("cannot be planned: {e}")))?;
+        let state = plan.spawn().map_err(|e| startup(path, e))?;
+        let mut m = Self {
+            state,
+            maps,
+            input_name,
+            output_name,
+        };
+        for _ in 0..2 {
+            let input = Tensor::zero::<f32>(&want_in).map_err(|e| startup(path, e))?;
+            m.state
+                .run(tvec!(input.into_tvalue()))
+                .map_err(|e| startup(path, format!("warm-up run failed: {e}")))?;
+        }
+        Ok(m)
+    }
+
+    /// Output maps: 1 (affordance) or 3 (affordance, roll, pitch).
+    pub fn map_count(&self) -> usize {
+        self.maps
+    }
+
+    /// The input and output node names.
+    pub fn io_names(&self) -> (&str, &str) {
+        (&self.input_name, &self.output_name)
+    }
+
+    /// Run on one tensor; write the maps into the loaned sample.
+    pub fn run(&mut self, t: &CropTensor, out: &mut AffordanceMaps) -> Result<(), RejectReason> {
+        // tract consumes owned input tensors: one 1 MiB allocation + copy per frame.
+        let input = Tensor::from_shape::<f32>(&[1, TENSOR_CHANNELS, GRID, GRID], &t.data)
+            .map_err(|_| RejectReason::InferenceFailed)?;
+        let result = self
+            .state
+            .run(tvec!(input.into_tvalue()))
+            .map_err(|_| RejectReason::InferenceFailed)?;
+        let maps = self.maps.min(MAX_MAPS);
+        let view = result[0]
+            .to_plain_array_view::<f32>()
+            .map_err(|_| RejectReason::InferenceFailed)?;
+        let src = view.as_slice().ok_or(RejectReason::InferenceFailed)?;
+        if src.len() != maps * GRID_CELLS {
+            return Err(RejectReason::InferenceFailed);
+        }
+        for (o, s) in out.maps[..maps * GRID_CELLS].iter_mut().zip(src) {
+            *o = if s.is_finite() { *s } else { 0.0 };
+        }
+        out.map_count = maps as u32;
+        Ok(())
+    }
+}
