@@ -96,7 +96,5 @@ fn killed_stage_restarts_and_the_pipeline_resumes_then_cleans_up() {
         drop(decisions);
         drop(node);
     }
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "iceoryx2 files left behind: {left:?}");
+    iso.assert_clean();
 }

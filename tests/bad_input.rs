@@ -322,7 +322,5 @@ fn bad_external_frames_are_rejected_counted_and_the_pipeline_keeps_running() {
     drop(camera);
     drop(decisions);
     drop(node);
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }

@@ -113,9 +113,7 @@ fn scene_then_replay_through_the_pipeline() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frames"]["produced"], 12);
     assert_eq!(v["frames"]["unaccounted"], 0);
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }
 
 #[test]
@@ -225,7 +223,5 @@ fn busy_poll_stages_run_the_same_pipeline() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frames"]["produced"], 20);
     assert_eq!(v["frames"]["unaccounted"], 0);
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }

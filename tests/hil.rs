@@ -24,9 +24,7 @@ fn hil(extra: &[&str]) -> (bool, serde_json::Value) {
             String::from_utf8_lossy(&out.stderr)
         )
     });
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
     (out.status.success(), v)
 }
 
@@ -107,9 +105,7 @@ fn top_shows_every_stage_of_a_running_pipeline() {
         let rate: f64 = fields[1].parse().unwrap();
         assert!(rate > 1.0, "{stage} rate {rate}");
     }
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }
 
 #[test]

@@ -53,9 +53,7 @@ fn fails_at_startup(path: &std::path::Path, expect: &[&str]) {
     }
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(stdout.is_empty(), "no frame may be processed: {stdout}");
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }
 
 #[test]
@@ -113,8 +111,6 @@ fn valid_models_run_in_the_pipeline() {
             "{name}: {}",
             v["rejects"]
         );
-        let left = iso.leftover_files();
-        iso.remove_global_segment();
-        assert!(left.is_empty(), "{left:?}");
+        iso.assert_clean();
     }
 }

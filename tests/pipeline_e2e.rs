@@ -111,9 +111,7 @@ fn grasps_lie_on_target(scorer: &str) {
     assert!(published >= v["frames"]["decided"].as_u64().unwrap(), "{v}");
     drop(decisions);
     drop(node);
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }
 
 #[test]

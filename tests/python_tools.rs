@@ -132,9 +132,7 @@ fn independent_hdrhistogram_reads_the_same_p99() {
             && dir.join("end_to_end_over_time.svg").exists()
     );
     let _ = std::fs::remove_dir_all(&dir);
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }
 
 #[test]
@@ -183,7 +181,5 @@ fn python_camera_driver_round_trips_frames() {
         );
     }
     assert!(stdout.contains("decisions:"), "{stdout}");
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }

@@ -50,9 +50,7 @@ fn stops_on(sig: i32) {
     assert!(stdout.contains("frames: produced"), "{stdout}");
     drop(decisions);
     drop(node);
-    let left = iso.leftover_files();
-    iso.remove_global_segment();
-    assert!(left.is_empty(), "{left:?}");
+    iso.assert_clean();
 }
 
 #[test]
@@ -185,8 +183,6 @@ fn two_runs_at_once_do_not_interfere() {
             frames,
             "each run sees only its own frames: {f}"
         );
-        let left = iso.leftover_files();
-        iso.remove_global_segment();
-        assert!(left.is_empty(), "{left:?}");
+        iso.assert_clean();
     }
 }

@@ -170,9 +170,8 @@ fn iceoryx2_hop(bytes: usize, busy: bool, iterations: usize) -> LatencySummary {
         .open_or_create()
         .expect("ack service");
     let ack_sub = ack.subscriber_builder().create().expect("ack subscriber");
+    // Both sides created all their ports before this barrier; a send connects to them.
     ready.wait();
-    // Let both sides see each other's ports.
-    std::thread::sleep(Duration::from_millis(50));
     for i in 0..iterations + WARMUP {
         let stamp = now_ns();
         let mut sample = publisher.loan_slice_uninit(bytes).expect("loan");

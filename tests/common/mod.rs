@@ -68,6 +68,13 @@ impl Isolation {
         out
     }
 
+    /// Assert that no iceoryx2 file of this test is left, then remove the global segment.
+    pub fn assert_clean(&self) {
+        let left = self.leftover_files();
+        self.remove_global_segment();
+        assert!(left.is_empty(), "iceoryx2 files left behind: {left:?}");
+    }
+
     /// Remove the global management segment this test's prefix created.
     pub fn remove_global_segment(&self) {
         if let Ok(rd) = std::fs::read_dir("/dev/shm") {

@@ -203,6 +203,11 @@ fn run_pipeline_inner(
                     for (_, other) in handles {
                         let _ = std::thread::JoinHandle::join(other);
                     }
+                    // Close the remaining interval links so the monitor ends, and join it:
+                    // its node must be dropped before the process exits, or its iceoryx2
+                    // files stay behind.
+                    drop(links);
+                    let _ = monitor.join();
                     return Err(err.unwrap_or_else(|| {
                         anyhow!("stage {} stopped during start-up", id.name())
                     }));
