@@ -104,13 +104,7 @@ fn scene_then_replay_through_the_pipeline() {
         format!("camera.replay_dir=\"{}\"", dir.display()),
     ]);
     args.extend(iso.args());
-    let out = dynamo().args(&args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = run_json(&args);
     assert_eq!(v["frames"]["produced"], 12);
     assert_eq!(v["frames"]["unaccounted"], 0);
     iso.assert_clean();
@@ -214,13 +208,7 @@ fn busy_poll_stages_run_the_same_pipeline() {
     .collect();
     args.extend(iso.args());
     args.extend(quick_scene_args());
-    let out = dynamo().args(&args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = run_json(&args);
     assert_eq!(v["frames"]["produced"], 20);
     assert_eq!(v["frames"]["unaccounted"], 0);
     iso.assert_clean();

@@ -212,6 +212,15 @@ impl StagesConfig {
         ]
     }
 
+    /// The highest SCHED_FIFO priority any stage asks for (0 = none).
+    pub fn max_priority(&self) -> u8 {
+        self.by_name()
+            .iter()
+            .map(|(_, s)| s.priority)
+            .max()
+            .unwrap_or(0)
+    }
+
     /// One stage's settings by name.
     pub fn get(&self, name: &str) -> Option<&StageConfig> {
         self.by_name()

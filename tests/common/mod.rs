@@ -93,6 +93,18 @@ pub fn dynamo() -> Command {
     Command::new(env!("CARGO_BIN_EXE_dynamo"))
 }
 
+/// Run dynamo to completion, assert it succeeded, and parse its stdout as JSON.
+pub fn run_json(args: &[String]) -> serde_json::Value {
+    let out = dynamo().args(args).output().expect("run dynamo");
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{args:?}: {e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
 /// Spawn dynamo with arguments, stdout and stderr piped.
 pub fn spawn(args: &[String]) -> Child {
     dynamo()

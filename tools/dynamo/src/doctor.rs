@@ -89,13 +89,7 @@ pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config).map_err(|e| anyhow!("invalid configuration: {e}"))?;
     let mut checks = Vec::new();
     let needs_rt = cfg.pipeline.require_rt;
-    let want_prio = cfg
-        .stages
-        .by_name()
-        .iter()
-        .map(|(_, s)| s.priority)
-        .max()
-        .unwrap_or(0);
+    let want_prio = cfg.stages.max_priority();
     let (rt_cur, rt_max) = rlimit(libc::RLIMIT_RTPRIO);
     let fifo = fifo_allowed(want_prio.max(1));
     checks.push(Check {

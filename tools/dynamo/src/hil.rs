@@ -79,13 +79,7 @@ pub fn run_controller(
 ) -> Result<ControllerTally> {
     // The controller runs above every stage, as a robot controller would: with SCHED_FIFO
     // stages it gets the next priority up (a warning if not permitted).
-    let top = cfg
-        .stages
-        .by_name()
-        .iter()
-        .map(|(_, s)| s.priority)
-        .max()
-        .unwrap_or(0);
+    let top = cfg.stages.max_priority();
     if top > 0 {
         if let Err(e) = dynamo_pipeline::rt::set_fifo_priority((top + 1).min(99)) {
             eprintln!("warning: UR emulator: {e}");
