@@ -113,42 +113,51 @@ pub struct SyntheticFrame {
     pub frame: PreparedFrame,
 }
 
-/// Render the synthetic scene for `seed` as seen from the observation pose; scenes whose
-/// objects are all (nearly) hidden are skipped to the next seed (deterministically).
-pub fn synthetic_frame(cfg: &Config, seed: u64) -> SyntheticFrame {
+/// What the capture stage sees of `scene` from the observation pose: the rendered frame
+/// (noise seeded by `noise_seed`) with a target chosen among the objects showing at least
+/// `width * height / 500` pixels, or `None` when no object is visible enough. The simulator
+/// renders its settled scenes through this function, so datasets see what the pipeline sees.
+pub fn observe_scene(cfg: &Config, scene: &Scene, noise_seed: u64) -> Option<PreparedFrame> {
     let c = &cfg.camera;
     let joints = c.observation_pose_rad;
     let cam = camera_model(cfg, &joints);
     let min_pixels = (c.width * c.height / 500).max(20);
+    let noise = Noise {
+        sigma_m: c.noise_sigma_m as f32,
+        dropout: c.dropout as f32,
+    };
+    let rendered = scene::render(scene, &cam, noise, noise_seed);
+    let target = scene::choose_target(scene, &rendered, min_pixels)?;
+    Some(PreparedFrame {
+        width: c.width as u32,
+        height: c.height as u32,
+        intrinsics: [cam.fx, cam.fy, cam.cx, cam.cy],
+        depth_unit_m: c.depth_unit_m as f32,
+        target_id: target as u32,
+        joints_rad: joints,
+        depth: rendered.depth_counts(c.depth_unit_m as f32),
+        mask: rendered.mask,
+    })
+}
+
+/// The noise seed of scene `seed`'s rendering.
+pub fn noise_seed_of(seed: u64) -> u64 {
+    seed ^ 0x006e_6f69_7365
+}
+
+/// A synthetic frame for `seed`: the scene generated from it as placed (no physics), seen
+/// from the observation pose. Seeds whose scene shows no target move on by 2^32.
+pub fn synthetic_frame(cfg: &Config, seed: u64) -> SyntheticFrame {
     let mut s = seed;
     loop {
         let scene = scene::generate_scene(s, scene_bin(cfg));
-        let noise = Noise {
-            sigma_m: c.noise_sigma_m as f32,
-            dropout: c.dropout as f32,
-        };
-        let rendered = scene::render(&scene, &cam, noise, s ^ 0x006e_6f69_7365);
-        if let Some(target) = scene::choose_target(&scene, &rendered, min_pixels) {
-            let depth = rendered.depth_counts(c.depth_unit_m as f32);
-            return SyntheticFrame {
-                scene,
-                frame: PreparedFrame {
-                    width: c.width as u32,
-                    height: c.height as u32,
-                    intrinsics: [cam.fx, cam.fy, cam.cx, cam.cy],
-                    depth_unit_m: c.depth_unit_m as f32,
-                    target_id: target as u32,
-                    joints_rad: joints,
-                    depth,
-                    mask: rendered.mask,
-                },
-            };
+        if let Some(frame) = observe_scene(cfg, &scene, noise_seed_of(s)) {
+            return SyntheticFrame { scene, frame };
         }
         s = s.wrapping_add(0x1_0000_0000);
     }
 }
 
-/// Frames rendered ahead, played in a loop.
 pub struct SyntheticSource {
     frames: Vec<PreparedFrame>,
 }

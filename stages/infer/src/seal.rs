@@ -158,12 +158,41 @@ pub fn seal_score(t: &CropTensor, p: [f32; 3], n: [f32; 3], params: &SealParams)
     if lateral_sum > MAX_LATERAL_SUM_M {
         return 0.0;
     }
+    score_from_rim_heights(&heights, params.cup_height_m)
+}
+
+/// `S = 1 - max_i min(1, |h_i - h_min| / cup_height)` from the rim contacts' heights along
+/// the approach (metres). Shared by the analytic scorer and the simulator, which measures
+/// the heights on the object's current surface at every physics step.
+pub fn score_from_rim_heights(heights: &[f32; RIM_POINTS], cup_height_m: f32) -> f32 {
     let h_min = heights.iter().copied().fold(f32::INFINITY, f32::min);
     let worst = heights
         .iter()
-        .map(|h| ((h - h_min).abs() / params.cup_height_m).min(1.0))
+        .map(|h| ((h - h_min).abs() / cup_height_m).min(1.0))
         .fold(0.0f32, f32::max);
+    if worst.is_nan() {
+        return 0.0;
+    }
     (1.0 - worst).clamp(0.0, 1.0)
+}
+
+/// Seal scores at or below this form no seal at any force (the original's `force_threshold`).
+pub const MIN_SEALABLE_SCORE: f32 = 0.1;
+
+/// Force (newtons) the cup needs to form a seal at deformation score `s_deform`
+/// (system identification of the original, with `s = 100 S`; FACTS.md section 1): a poorer
+/// seal needs more force. Returns the mean force and the branch's noise standard deviation,
+/// or `None` when no seal is possible (`S <= 0.1`).
+pub fn seal_force_n(s_deform: f32) -> Option<(f32, f32)> {
+    if s_deform.is_nan() || s_deform <= MIN_SEALABLE_SCORE {
+        return None;
+    }
+    let s = 100.0 * s_deform.min(1.0);
+    Some(if s < 80.0 {
+        (22.263_61 - 0.178_441_47 * s, 1.6678f32.sqrt())
+    } else {
+        (7.662_282 - 0.056_220_74 * s, 1.4156f32.sqrt())
+    })
 }
 
 /// The seal map: S_deform at every target cell with a normal; 0 elsewhere.
@@ -183,6 +212,26 @@ mod tests {
     use dynamo_pipeline::frames::{boxed_zeroed, GridToPixel};
 
     const FX: f32 = 700.0;
+
+    #[test]
+    fn seal_force_follows_the_code_branches() {
+        // A poorer seal needs more force; the branches meet the original's numbers.
+        let (f100, _) = seal_force_n(1.0).unwrap();
+        let (f80, _) = seal_force_n(0.8).unwrap();
+        let (f50, sd50) = seal_force_n(0.5).unwrap();
+        assert!((f100 - (7.66228198 - 5.622074)).abs() < 1e-4);
+        assert!((f80 - (7.66228198 - 0.05622074 * 80.0)).abs() < 1e-4);
+        assert!((f50 - (22.26361025 - 0.17844147 * 50.0)).abs() < 1e-4);
+        assert!((sd50 - 1.6678f32.sqrt()).abs() < 1e-6);
+        assert!(f100 < f80 && f80 < f50);
+        assert!(seal_force_n(0.1).is_none() && seal_force_n(f32::NAN).is_none());
+        // Flat rim -> 1; one rim point a cup height off -> 0.
+        let flat = [0.01f32; RIM_POINTS];
+        assert_eq!(score_from_rim_heights(&flat, 0.023), 1.0);
+        let mut tilted = flat;
+        tilted[3] += 0.023;
+        assert_eq!(score_from_rim_heights(&tilted, 0.023), 0.0);
+    }
 
     /// A metric-mode tensor of a camera (fx = 700, 1 px per cell, principal point at the grid
     /// centre) looking at a surface given as depth along each ray (`None` = no target).

@@ -1,0 +1,209 @@
+//! Labelling one scene: candidate grasps and their simulated outcomes (thesis chapter 3.5).
+//!
+//! Candidates are the visible target surface on an 8 mm grid (the camera-frame x, y of each
+//! target cell, binned at `grid_spacing_m`; the cell nearest each bin's centre stands for
+//! it), plus the `seal_candidates` best cells of the analytic seal map (the pipeline's
+//! scorer) at least one grid spacing apart. Each is checked for reachability with the reach
+//! stage's planner, then executed in physics. The label map is -100 (unlabelled) except at
+//! candidate cells, which hold the grasp score in [0, 1].
+
+use crate::config::SimConfig;
+use crate::episode::{grasp_at_cell, reachable, CellGrasp, Episode};
+use crate::grasp::{execute, unreachable, GraspResult, Outcome};
+use dynamo_crop::normals::NormalMap;
+use dynamo_infer::seal::{seal_map, SealParams};
+use dynamo_pipeline::frames::{GRID, GRID_CELLS};
+use dynamo_reach::planner::ReachPlanner;
+use dynamo_rt_config::Config;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// The value of unlabelled pixels (PyTorch's ignore index, as in the original dataset).
+pub const UNLABELLED: f32 = -100.0;
+
+/// Where a candidate came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CandidateSource {
+    /// The 8 mm surface grid.
+    Grid,
+    /// The analytic seal scorer's best points.
+    Seal,
+}
+
+/// One labelled grasp.
+#[derive(Debug, Clone, Serialize)]
+pub struct LabelledGrasp {
+    /// Grid cell (row, col).
+    pub cell: [u16; 2],
+    /// Where it came from.
+    pub source: CandidateSource,
+    /// Analytic seal score at the cell.
+    pub seal_score: f32,
+    /// Base-frame grasp point, metres.
+    pub point_m: [f32; 3],
+    /// Base-frame approach.
+    pub approach: [f32; 3],
+    /// The simulated attempt.
+    #[serde(flatten)]
+    pub result: GraspResult,
+}
+
+/// Scratch reused across scenes.
+pub struct Labeller {
+    normals: NormalMap,
+    seal: Vec<f32>,
+    params: SealParams,
+    normal_radius_m: f32,
+}
+
+impl Labeller {
+    /// For the pipeline configuration's seal and normal settings.
+    pub fn new(cfg: &Config) -> Self {
+        Self {
+            normals: NormalMap::new(),
+            seal: vec![0.0; GRID_CELLS],
+            params: SealParams::from_config(&cfg.infer),
+            normal_radius_m: cfg.infer.normal_radius_m as f32,
+        }
+    }
+
+    /// The candidate cells of an episode, deterministic order (grid first, then seal).
+    pub fn candidates(
+        &mut self,
+        ep: &Episode,
+        sim: &SimConfig,
+    ) -> Vec<(usize, CandidateSource, f32)> {
+        let t = &*ep.tensor;
+        self.normals.compute(t, self.normal_radius_m);
+        seal_map(t, &self.normals, &self.params, &mut self.seal);
+        let g = sim.grid_spacing_m;
+        // Bin -> (distance to the bin centre, cell).
+        let mut bins: BTreeMap<(i32, i32), (f32, usize)> = BTreeMap::new();
+        for cell in 0..GRID_CELLS {
+            if t.valid[cell] == 0 || t.data[3 * GRID_CELLS + cell] < 0.5 {
+                continue;
+            }
+            let [x, y, _] = t.point(cell);
+            let key = ((x / g).floor() as i32, (y / g).floor() as i32);
+            let (cx, cy) = ((key.0 as f32 + 0.5) * g, (key.1 as f32 + 0.5) * g);
+            let d = (x - cx).hypot(y - cy);
+            let e = bins.entry(key).or_insert((f32::INFINITY, cell));
+            if d < e.0 {
+                *e = (d, cell);
+            }
+        }
+        let mut grid: Vec<usize> = bins.values().map(|&(_, c)| c).collect();
+        let budget = sim
+            .max_candidates
+            .saturating_sub(sim.seal_candidates)
+            .max(1);
+        if grid.len() > budget {
+            let stride = grid.len() as f64 / budget as f64;
+            grid = (0..budget)
+                .map(|k| grid[(k as f64 * stride) as usize])
+                .collect();
+        }
+        let mut out: Vec<(usize, CandidateSource, f32)> = grid
+            .iter()
+            .map(|&c| (c, CandidateSource::Grid, self.seal[c]))
+            .collect();
+        // Seal's best cells, at least a grid spacing from each other and from grid cells.
+        let mut order: Vec<usize> = (0..GRID_CELLS).filter(|&c| self.seal[c] > 0.0).collect();
+        order.sort_by(|&a, &b| self.seal[b].total_cmp(&self.seal[a]).then(a.cmp(&b)));
+        let mut chosen: Vec<usize> = Vec::new();
+        for c in order {
+            if chosen.len() >= sim.seal_candidates {
+                break;
+            }
+            let p = t.point(c);
+            let far = chosen.iter().all(|&o| {
+                let q = t.point(o);
+                (p[0] - q[0]).hypot(p[1] - q[1]) >= g
+            });
+            if far && !grid.contains(&c) {
+                chosen.push(c);
+            }
+        }
+        out.extend(
+            chosen
+                .iter()
+                .map(|&c| (c, CandidateSource::Seal, self.seal[c])),
+        );
+        out
+    }
+
+    /// Label an episode: every candidate executed; returns the grasps and the label map.
+    pub fn label(
+        &mut self,
+        ep: &Episode,
+        sim: &SimConfig,
+        planner: &mut ReachPlanner,
+    ) -> (Vec<LabelledGrasp>, Vec<f32>) {
+        let cands = self.candidates(ep, sim);
+        let mut labels = vec![UNLABELLED; GRID_CELLS];
+        let mut grasps = Vec::with_capacity(cands.len());
+        let target = ep.frame.target_id as u8;
+        for (k, (cell, source, seal_score)) in cands.into_iter().enumerate() {
+            let Some(g) = grasp_at_cell(ep, cell, self.normal_radius_m, seal_score) else {
+                continue;
+            };
+            let result = attempt(
+                ep,
+                &g,
+                sim,
+                planner,
+                target,
+                attempt_seed(ep.scene_seed, k as u64),
+                false,
+            );
+            labels[cell] = result.score;
+            grasps.push(LabelledGrasp {
+                cell: [(cell / GRID) as u16, (cell % GRID) as u16],
+                source,
+                seal_score,
+                point_m: g.command.point_m.to_array(),
+                approach: g.command.approach.to_array(),
+                result,
+            });
+        }
+        (grasps, labels)
+    }
+}
+
+/// The noise seed of attempt `k` on a scene.
+pub fn attempt_seed(scene_seed: u64, k: u64) -> u64 {
+    scene_seed
+        .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        .wrapping_add(k.wrapping_mul(0xbf58_476d_1ce4_e5b9))
+        ^ 0x6772_6173_70
+}
+
+/// Reachability, then physics.
+pub fn attempt(
+    ep: &Episode,
+    g: &CellGrasp,
+    sim: &SimConfig,
+    planner: &mut ReachPlanner,
+    target: u8,
+    seed: u64,
+    trace: bool,
+) -> GraspResult {
+    if !reachable(planner, ep, &g.candidate) {
+        return unreachable();
+    }
+    execute(&ep.settled, target, &g.command, sim, seed, trace)
+}
+
+/// Outcome counts of a set of grasps, in [`Outcome::ALL`] order.
+pub fn outcome_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> [u64; 7] {
+    let mut n = [0u64; 7];
+    for r in results {
+        let i = Outcome::ALL
+            .iter()
+            .position(|&o| o == r.outcome)
+            .expect("listed");
+        n[i] += 1;
+    }
+    n
+}
