@@ -25,8 +25,15 @@ pub struct SimConfig {
     pub rest_speed_m_s: f32,
     /// ... and turning slower than this, radians per second.
     pub rest_angular_rad_s: f32,
-    /// Consecutive steps at rest that end settling or mark the target as supported.
+    /// Consecutive steps at rest that end settling; also the window over which the target's
+    /// motion is judged during a grasp.
     pub rest_steps: usize,
+    /// During a grasp the target "moves" when it travelled more than this over the last
+    /// `rest_steps` steps, metres (the original's test was 0.3 mm per step); contact jitter
+    /// under a rising force stays below it.
+    pub move_threshold_m: f32,
+    /// ... or turned more than this over the window, degrees.
+    pub move_threshold_deg: f32,
     /// Constant push while the target moves, newtons (thesis: f_c). 3 N tips a 120 mm
     /// cylinder pushed near its top and slides a box, but does not tip one pushed low.
     pub push_force_n: f32,
@@ -75,9 +82,11 @@ impl Default for SimConfig {
             rest_speed_m_s: 0.005,
             rest_angular_rad_s: 0.05,
             rest_steps: 6,
+            move_threshold_m: 0.001,
+            move_threshold_deg: 1.0,
             push_force_n: 3.0,
             ramp_n_per_s: 30.0,
-            horizon_s: 1.5,
+            horizon_s: 3.0,
             topple_deg: 25.0,
             approach_start_m: 0.10,
             cup_radius_m: 0.02,
@@ -146,6 +155,8 @@ impl SimConfig {
         positive("settle_max_shift_m", self.settle_max_shift_m)?;
         positive("rest_speed_m_s", self.rest_speed_m_s)?;
         positive("rest_angular_rad_s", self.rest_angular_rad_s)?;
+        positive("move_threshold_m", self.move_threshold_m)?;
+        positive("move_threshold_deg", self.move_threshold_deg)?;
         positive("push_force_n", self.push_force_n)?;
         positive("ramp_n_per_s", self.ramp_n_per_s)?;
         positive("horizon_s", self.horizon_s)?;

@@ -7,13 +7,13 @@
 //! `ReachPlanner::try_candidate` from the observation pose. One implementation of each.
 
 use crate::config::SimConfig;
-use crate::grasp::GraspCommand;
+use crate::grasp::{GraspCommand, Outcome};
 use crate::world::{settle, SettleFailure, SettledScene};
 use dynamo_capture::scene::generate_scene;
 use dynamo_capture::{noise_seed_of, observe_scene, scene_bin, PreparedFrame};
 use dynamo_crop::normals::normal_at;
 use dynamo_crop::{crop, CountsDepth, CropScratch, ImageView};
-use dynamo_pipeline::frames::{boxed_zeroed, CropTensor, GraspCandidate, GRID};
+use dynamo_pipeline::frames::{boxed_zeroed, CropTensor, DecisionStatus, GraspCandidate, GRID};
 use dynamo_reach::planner::{ArmState, ReachPlanner};
 use dynamo_rt_config::Config;
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -187,9 +187,16 @@ pub fn grasp_at_cell(
     })
 }
 
-/// True when the reach stage would accept the candidate from the observation pose.
-pub fn reachable(planner: &mut ReachPlanner, ep: &Episode, c: &GraspCandidate) -> bool {
-    planner
-        .try_candidate(c, &ep.camera, &ArmState::at_rest(ep.frame.joints_rad))
-        .is_ok()
+/// `Ok` when the reach stage would accept the candidate from the observation pose, else the
+/// simulator outcome of its refusal.
+pub fn reachable(
+    planner: &mut ReachPlanner,
+    ep: &Episode,
+    c: &GraspCandidate,
+) -> Result<(), Outcome> {
+    match planner.try_candidate(c, &ep.camera, &ArmState::at_rest(ep.frame.joints_rad)) {
+        Ok(_) => Ok(()),
+        Err(DecisionStatus::Collision) => Err(Outcome::ArmCollision),
+        Err(_) => Err(Outcome::Unreachable),
+    }
 }

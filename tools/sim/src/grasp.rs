@@ -25,6 +25,7 @@
 
 use crate::config::SimConfig;
 use crate::world::{build_world, PhysicsScene, SettledScene};
+use dynamo_capture::scene::Shape;
 use dynamo_infer::seal::{score_from_rim_heights, seal_force_n, tangent_basis, RIM_POINTS};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -46,8 +47,10 @@ pub enum Outcome {
     Success,
     /// The tool touched another object or the bin before the target.
     Collision,
-    /// The arm cannot reach the grasp pose (IK, joint limits, arm vs bin).
+    /// The arm cannot reach the grasp pose (IK, joint limits, singular approach).
     Unreachable,
+    /// The arm or tool body would hit the bin on the approach (the reach stage's check).
+    ArmCollision,
     /// The cup's centre line does not meet the target.
     MissedTarget,
     /// The target turned away from under the cup (the centre line left it).
@@ -60,10 +63,11 @@ pub enum Outcome {
 
 impl Outcome {
     /// Every outcome, in report order.
-    pub const ALL: [Outcome; 7] = [
+    pub const ALL: [Outcome; 8] = [
         Outcome::Success,
         Outcome::Collision,
         Outcome::Unreachable,
+        Outcome::ArmCollision,
         Outcome::MissedTarget,
         Outcome::LostContact,
         Outcome::Toppled,
@@ -76,6 +80,7 @@ impl Outcome {
             Outcome::Success => "success",
             Outcome::Collision => "collision",
             Outcome::Unreachable => "unreachable",
+            Outcome::ArmCollision => "arm_collision",
             Outcome::MissedTarget => "missed_target",
             Outcome::LostContact => "lost_contact",
             Outcome::Toppled => "toppled",
@@ -145,8 +150,15 @@ impl GraspResult {
 }
 
 /// A failed attempt with no physics (the caller's reachability check).
-pub fn unreachable() -> GraspResult {
-    GraspResult::failed(Outcome::Unreachable)
+pub fn not_reached(outcome: Outcome) -> GraspResult {
+    GraspResult::failed(outcome)
+}
+
+impl GraspResult {
+    /// A failure decided before physics (unreachable, no candidate).
+    pub fn from_outcome(outcome: Outcome) -> Self {
+        Self::failed(outcome)
+    }
 }
 
 fn perturb(cmd: &GraspCommand, cfg: &SimConfig, rng: &mut ChaCha8Rng) -> GraspCommand {
@@ -209,11 +221,20 @@ fn first_touch(
     best
 }
 
-fn tilt_rad(initial: Quat, now: Quat) -> f32 {
-    // The axis that was vertical at the start, where it points now.
-    let up_local = initial.inverse() * Vec3::Z;
-    let up_now = now * up_local;
-    up_now.dot(Vec3::Z).clamp(-1.0, 1.0).acos()
+/// How far the target turned over, radians. A cuboid: the tilt of its initially vertical
+/// local axis. A cylinder: the change of its axis' angle to the vertical, so a lying
+/// cylinder rolling about its own axis (it moves, and pays p_move) does not count as toppled.
+fn topple_angle_rad(shape: &Shape, initial: Quat, now: Quat) -> f32 {
+    match shape {
+        Shape::Cuboid { .. } => {
+            let up_local = initial.inverse() * Vec3::Z;
+            (now * up_local).dot(Vec3::Z).clamp(-1.0, 1.0).acos()
+        }
+        Shape::Cylinder { .. } => {
+            let elevation = |q: Quat| (q * Vec3::Z).dot(Vec3::Z).abs().clamp(0.0, 1.0).acos();
+            (elevation(now) - elevation(initial)).abs()
+        }
+    }
 }
 
 /// Execute one grasp on `settled` (reset to its settled state first). `seed` draws the
@@ -265,12 +286,20 @@ pub fn execute(
         (t1 * a.cos() + t2 * a.sin()) * cfg.cup_radius_m
     });
     let initial_rot = *phys.world.bodies[target_body].rotation();
+    let target_shape = settled
+        .scene
+        .objects
+        .iter()
+        .find(|o| o.id == target_id)
+        .map(|o| o.shape)
+        .expect("the target is a scene object");
     let mut prev_t = phys.world.bodies[target_body].translation();
     let mut prev_q = initial_rot;
     let mut movement = 0.0f32;
     let mut force = cfg.push_force_n;
     let mut ramping = false;
-    let mut still = 0usize;
+    let mut window = vec![(prev_t, prev_q); cfg.rest_steps];
+    let move_angle = cfg.move_threshold_deg.to_radians();
     let mut samples = Vec::new();
     let topple = cfg.topple_deg.to_radians();
     let mut s_deform = 0.0f32;
@@ -314,19 +343,24 @@ pub fn execute(
             0.0
         };
         let required = seal_force_n(s_deform).map(|(mean, sd)| (mean + force_noise * sd).max(0.5));
-        // Force control: constant push while moving, ramp once supported.
-        let body = &phys.world.bodies[target_body];
-        let moving = body.linvel().length() >= cfg.rest_speed_m_s
-            || body.angvel().length() >= cfg.rest_angular_rad_s;
+        // Force control: constant push while moving, ramp once supported. Motion is judged
+        // over a window of steps, so contact jitter against a wall is not "moving".
+        let (t_now, q_now) = {
+            let b = &phys.world.bodies[target_body];
+            (b.translation(), *b.rotation())
+        };
+        let slot = step % window.len();
+        let (t_then, q_then) = window[slot];
+        let full = step >= window.len();
+        let moving = full
+            && ((t_now - t_then).length() > cfg.move_threshold_m
+                || q_now.angle_between(q_then) > move_angle);
+        window[slot] = (t_now, q_now);
         if moving {
-            still = 0;
             ramping = false;
             force = cfg.push_force_n;
-        } else {
-            still += 1;
-            if still >= cfg.rest_steps {
-                ramping = true;
-            }
+        } else if full {
+            ramping = true;
         }
         if ramping {
             if let Some(req) = required {
@@ -364,7 +398,7 @@ pub fn execute(
         movement += (t - prev_t).length() + (1.0 - q.dot(prev_q).abs());
         prev_t = t;
         prev_q = q;
-        if tilt_rad(initial_rot, q) > topple {
+        if topple_angle_rad(&target_shape, initial_rot, q) > topple {
             return finish(
                 Outcome::Toppled,
                 movement,

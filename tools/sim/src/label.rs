@@ -9,7 +9,7 @@
 
 use crate::config::SimConfig;
 use crate::episode::{grasp_at_cell, reachable, CellGrasp, Episode};
-use crate::grasp::{execute, unreachable, GraspResult, Outcome};
+use crate::grasp::{execute, not_reached, GraspResult, Outcome};
 use dynamo_crop::normals::NormalMap;
 use dynamo_infer::seal::{seal_map, SealParams};
 use dynamo_pipeline::frames::{GRID, GRID_CELLS};
@@ -189,15 +189,15 @@ pub fn attempt(
     seed: u64,
     trace: bool,
 ) -> GraspResult {
-    if !reachable(planner, ep, &g.candidate) {
-        return unreachable();
+    if let Err(outcome) = reachable(planner, ep, &g.candidate) {
+        return not_reached(outcome);
     }
     execute(&ep.settled, target, &g.command, sim, seed, trace)
 }
 
 /// Outcome counts of a set of grasps, in [`Outcome::ALL`] order.
-pub fn outcome_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> [u64; 7] {
-    let mut n = [0u64; 7];
+pub fn outcome_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> [u64; 8] {
+    let mut n = [0u64; 8];
     for r in results {
         let i = Outcome::ALL
             .iter()

@@ -7,7 +7,9 @@
 //! [`eval`] (the thesis' Table 3.4 protocol), [`raster`] and [`show`] (pictures).
 
 pub mod config;
+pub mod dataset;
 pub mod episode;
+pub mod eval;
 pub mod grasp;
 pub mod label;
 pub mod world;

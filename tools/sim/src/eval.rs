@@ -1,0 +1,428 @@
+//! The thesis' Table 3.4 protocol: each method picks grasps through the pipeline's own
+//! stages, the simulator executes them.
+//!
+//! For every held-out scene (seed `S + i`) and method:
+//! 1. the scene is settled, observed and cropped exactly as for the dataset;
+//! 2. the method's scorer (`dynamo_infer::Scorer`: centroid, seal, or the ONNX model) makes
+//!    the affordance map; the cluster stage's selector (DBSCAN, ranking) and candidate
+//!    geometry turn it into ranked candidates;
+//! 3. as the reach stage does, candidates the arm cannot reach are skipped; the first
+//!    `grasps` reachable ones are executed (cycled when there are fewer, e.g. the centroid's
+//!    single point; each attempt draws its own controller noise), each from the settled
+//!    state (the scene is reset, i.e. re-settled, between attempts). No reachable candidate:
+//!    every attempt of that scene fails;
+//! 4. a scene's success rate is successes / grasps; the table gives the mean and the
+//!    standard deviation across scenes per method.
+//!
+//! Attempt k of a scene draws the same noise for every method, so methods that choose the
+//! same point get the same outcome.
+
+use crate::config::SimConfig;
+use crate::episode::{command_of, prepare, reachable, CellGrasp, Episode};
+use crate::grasp::{execute, GraspResult, Outcome};
+use crate::label::attempt_seed;
+use dynamo_cluster::{candidates_from_picks, Selector};
+use dynamo_crop::CropScratch;
+use dynamo_infer::seal::SealParams;
+use dynamo_infer::Scorer;
+use dynamo_pipeline::frames::{boxed_zeroed, AffordanceMaps, GraspCandidate, GRID_CELLS};
+use dynamo_reach::planner::ReachPlanner;
+use dynamo_rt_config::{Config, Scorer as ScorerKind};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Candidates ranked per scene before the reach filter.
+const RANKED_CANDIDATES: usize = 32;
+
+/// A method under evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Method {
+    /// Its scorer.
+    pub kind: ScorerKind,
+}
+
+impl Method {
+    /// Parse `centroid`, `seal` or `model`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let kind = match s.trim() {
+            "centroid" => ScorerKind::Centroid,
+            "seal" => ScorerKind::Seal,
+            "model" => ScorerKind::Model,
+            other => {
+                return Err(format!(
+                    "--methods: unknown method {other:?} (expected centroid, seal, model)"
+                ))
+            }
+        };
+        Ok(Self { kind })
+    }
+
+    /// Name in tables.
+    pub fn name(&self) -> &'static str {
+        match self.kind {
+            ScorerKind::Centroid => "centroid",
+            ScorerKind::Seal => "seal",
+            ScorerKind::Model => "model",
+        }
+    }
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    /// Held-out scenes.
+    pub scenes: usize,
+    /// Grasps executed per scene and method (thesis: 5).
+    pub grasps: usize,
+    /// First seed; scene i uses seed + i.
+    pub seed: u64,
+    /// Methods, in table order.
+    pub methods: Vec<Method>,
+    /// Worker threads.
+    pub jobs: usize,
+}
+
+/// One method on one scene.
+#[derive(Debug, Clone)]
+pub struct SceneOutcome {
+    /// Attempts that sealed.
+    pub successes: usize,
+    /// Every attempt's result.
+    pub attempts: Vec<GraspResult>,
+    /// Candidates the method proposed (before the reach filter).
+    pub proposed: usize,
+    /// Of those, reachable.
+    pub reachable: usize,
+}
+
+/// One scene, every method.
+#[derive(Debug, Clone)]
+pub struct SceneEval {
+    /// Scene index.
+    pub index: usize,
+    /// Seed asked for.
+    pub seed: u64,
+    /// Per method, plan order.
+    pub methods: Vec<SceneOutcome>,
+}
+
+/// Per-method totals.
+#[derive(Debug, Clone)]
+pub struct MethodSummary {
+    /// Method name.
+    pub name: &'static str,
+    /// Mean scene success rate.
+    pub success_rate: f64,
+    /// Standard deviation of the scene success rate across scenes (n - 1).
+    pub std_across_scenes: f64,
+    /// Picks executed.
+    pub picks: usize,
+    /// Picks that sealed.
+    pub successes: usize,
+    /// Outcome counts, [`Outcome::ALL`] order.
+    pub outcomes: [u64; 8],
+    /// Scenes with no reachable candidate.
+    pub scenes_without_reachable: usize,
+}
+
+struct MethodState {
+    scorer: Scorer,
+    maps: Box<AffordanceMaps>,
+}
+
+fn method_states(cfg: &Config, methods: &[Method]) -> Result<Vec<MethodState>, String> {
+    methods
+        .iter()
+        .map(|m| {
+            let mut infer = cfg.infer.clone();
+            infer.scorer = m.kind;
+            Ok(MethodState {
+                scorer: Scorer::new(&infer).map_err(|e| format!("method {}: {e}", m.name()))?,
+                maps: boxed_zeroed::<AffordanceMaps>(),
+            })
+        })
+        .collect()
+}
+
+/// Candidates of one method on one episode, ranked (cluster stage), before the reach filter.
+pub fn ranked_candidates(
+    cfg: &Config,
+    ep: &Episode,
+    state_scorer: &mut Scorer,
+    maps: &mut AffordanceMaps,
+    selector: &mut Selector,
+    out: &mut [GraspCandidate],
+) -> usize {
+    if state_scorer.score(&ep.tensor, maps).is_err() {
+        return 0;
+    }
+    let t = &*ep.tensor;
+    let mask = &t.data[3 * GRID_CELLS..4 * GRID_CELLS];
+    let picks = selector.rank(&maps.maps[..GRID_CELLS], mask);
+    let mut cluster = cfg.cluster.clone();
+    cluster.max_candidates = out.len();
+    candidates_from_picks(
+        t,
+        picks,
+        &cluster,
+        &SealParams::from_config(&cfg.infer),
+        cfg.infer.normal_radius_m as f32,
+        out,
+    )
+}
+
+fn eval_scene(
+    cfg: &Config,
+    sim: &SimConfig,
+    plan: &EvalPlan,
+    index: usize,
+    planner: &mut ReachPlanner,
+    scratch: &mut CropScratch,
+    states: &mut [MethodState],
+    selector: &mut Selector,
+) -> Result<SceneEval, String> {
+    let seed = plan.seed.wrapping_add(index as u64);
+    let ep = prepare(cfg, sim, planner, scratch, seed).map_err(|e| e.to_string())?;
+    let target = ep.frame.target_id as u8;
+    let mut methods = Vec::with_capacity(states.len());
+    let mut cands = [GraspCandidate::default(); RANKED_CANDIDATES];
+    for st in states.iter_mut() {
+        let n = ranked_candidates(cfg, &ep, &mut st.scorer, &mut st.maps, selector, &mut cands);
+        let mut reach: Vec<GraspCandidate> = Vec::new();
+        for c in &cands[..n] {
+            if reach.len() >= plan.grasps {
+                break;
+            }
+            if reachable(planner, &ep, c).is_ok() {
+                reach.push(*c);
+            }
+        }
+        let mut attempts = Vec::with_capacity(plan.grasps);
+        for k in 0..plan.grasps {
+            let seed = attempt_seed(ep.scene_seed, 1_000_000 + k as u64);
+            let r = if reach.is_empty() {
+                // Why the first proposal failed, or no proposal at all.
+                match cands[..n].first() {
+                    Some(c) => GraspResult::from_outcome(
+                        reachable(planner, &ep, c)
+                            .err()
+                            .unwrap_or(Outcome::Unreachable),
+                    ),
+                    None => GraspResult::from_outcome(Outcome::MissedTarget),
+                }
+            } else {
+                let c = reach[k % reach.len()];
+                let g = CellGrasp {
+                    cell: 0,
+                    candidate: c,
+                    command: command_of(&ep.camera, &c),
+                };
+                execute(&ep.settled, target, &g.command, sim, seed, false)
+            };
+            attempts.push(r);
+        }
+        methods.push(SceneOutcome {
+            successes: attempts
+                .iter()
+                .filter(|r| r.outcome == Outcome::Success)
+                .count(),
+            attempts,
+            proposed: n,
+            reachable: reach.len(),
+        });
+    }
+    Ok(SceneEval {
+        index,
+        seed,
+        methods,
+    })
+}
+
+/// Run the evaluation; `progress(scenes done)` after each scene.
+pub fn evaluate(
+    cfg: &Config,
+    sim: &SimConfig,
+    plan: &EvalPlan,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Vec<SceneEval>, String> {
+    sim.validate().map_err(|e| e.to_string())?;
+    if plan.scenes == 0 || plan.grasps == 0 || plan.methods.is_empty() {
+        return Err("--scenes, --grasps and --methods must be non-empty".into());
+    }
+    // Fail before any scene when a method cannot start (e.g. a bad model file).
+    drop(method_states(cfg, &plan.methods)?);
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let jobs = plan.jobs.clamp(1, 64);
+    let results: Vec<Result<SceneEval, String>> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..jobs)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut mine = Vec::new();
+                    let mut states = match method_states(cfg, &plan.methods) {
+                        Ok(s) => s,
+                        Err(e) => return vec![Err(e)],
+                    };
+                    let mut planner = ReachPlanner::new(cfg);
+                    let mut scratch = CropScratch::new();
+                    let mut selector = Selector::new(&cfg.cluster);
+                    loop {
+                        let index = next.fetch_add(1, Ordering::Relaxed);
+                        if index >= plan.scenes {
+                            break;
+                        }
+                        mine.push(eval_scene(
+                            cfg,
+                            sim,
+                            plan,
+                            index,
+                            &mut planner,
+                            &mut scratch,
+                            &mut states,
+                            &mut selector,
+                        ));
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+                    }
+                    mine
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().expect("evaluation worker panicked"))
+            .collect()
+    });
+    let mut scenes = results.into_iter().collect::<Result<Vec<_>, _>>()?;
+    scenes.sort_by_key(|s| s.index);
+    Ok(scenes)
+}
+
+/// Per-method summary of an evaluation.
+pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
+    plan.methods
+        .iter()
+        .enumerate()
+        .map(|(m, method)| {
+            let rates: Vec<f64> = scenes
+                .iter()
+                .map(|s| s.methods[m].successes as f64 / plan.grasps as f64)
+                .collect();
+            let n = rates.len() as f64;
+            let mean = rates.iter().sum::<f64>() / n;
+            let var = if rates.len() > 1 {
+                rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0)
+            } else {
+                0.0
+            };
+            let mut outcomes = [0u64; 8];
+            for s in scenes {
+                for a in &s.methods[m].attempts {
+                    let i = Outcome::ALL
+                        .iter()
+                        .position(|&o| o == a.outcome)
+                        .expect("listed");
+                    outcomes[i] += 1;
+                }
+            }
+            MethodSummary {
+                name: method.name(),
+                success_rate: mean,
+                std_across_scenes: var.sqrt(),
+                picks: scenes.len() * plan.grasps,
+                successes: scenes.iter().map(|s| s.methods[m].successes).sum(),
+                outcomes,
+                scenes_without_reachable: scenes
+                    .iter()
+                    .filter(|s| s.methods[m].reachable == 0)
+                    .count(),
+            }
+        })
+        .collect()
+}
+
+/// The markdown table.
+pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
+    let mut s = format!(
+        "Simulated picking, {} held-out scenes (seeds {}..{}) x {} grasps per method\n\n",
+        plan.scenes,
+        plan.seed,
+        plan.seed + plan.scenes as u64,
+        plan.grasps
+    );
+    s.push_str(
+        "| method | success | std across scenes | picks | successes | no reachable candidate |",
+    );
+    for o in &Outcome::ALL[1..] {
+        s.push_str(&format!(" {} |", o.name()));
+    }
+    s.push_str("\n|---|---:|---:|---:|---:|---:|");
+    for _ in &Outcome::ALL[1..] {
+        s.push_str("---:|");
+    }
+    s.push('\n');
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {:.2} % | {:.2} % | {} | {} | {} scenes |",
+            r.name,
+            100.0 * r.success_rate,
+            100.0 * r.std_across_scenes,
+            r.picks,
+            r.successes,
+            r.scenes_without_reachable
+        ));
+        for n in &r.outcomes[1..] {
+            s.push_str(&format!(" {n} |"));
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// The CSV (one row per method).
+pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
+    let mut s = String::from(
+        "method,scenes,grasps_per_scene,first_seed,picks,successes,success_rate,std_across_scenes,scenes_without_reachable",
+    );
+    for o in &Outcome::ALL {
+        s.push_str(&format!(",{}", o.name()));
+    }
+    s.push('\n');
+    for r in rows {
+        s.push_str(&format!(
+            "{},{},{},{},{},{},{:.6},{:.6},{}",
+            r.name,
+            plan.scenes,
+            plan.grasps,
+            plan.seed,
+            r.picks,
+            r.successes,
+            r.success_rate,
+            r.std_across_scenes,
+            r.scenes_without_reachable
+        ));
+        for n in r.outcomes {
+            s.push_str(&format!(",{n}"));
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// Per-scene CSV (scene, seed, then successes per method).
+pub fn scenes_csv(plan: &EvalPlan, scenes: &[SceneEval]) -> String {
+    let mut s = String::from("index,seed");
+    for m in &plan.methods {
+        s.push_str(&format!(
+            ",{0}_successes,{0}_proposed,{0}_reachable",
+            m.name()
+        ));
+    }
+    s.push('\n');
+    for sc in scenes {
+        s.push_str(&format!("{},{}", sc.index, sc.seed));
+        for m in &sc.methods {
+            s.push_str(&format!(",{},{},{}", m.successes, m.proposed, m.reachable));
+        }
+        s.push('\n');
+    }
+    s
+}
