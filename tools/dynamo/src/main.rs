@@ -8,6 +8,7 @@ mod launch;
 mod monitor;
 mod report;
 mod report_cmd;
+mod sim_cmd;
 mod svg;
 mod tools;
 mod top;
@@ -23,7 +24,7 @@ use std::process::ExitCode;
 static ALLOCATOR: alloc_count::CountingAllocator = alloc_count::CountingAllocator;
 
 /// Exit status for a configuration error (nothing was started).
-const EXIT_CONFIG: u8 = 2;
+pub const EXIT_CONFIG: u8 = 2;
 
 #[derive(Parser)]
 #[command(
@@ -131,6 +132,13 @@ enum Command {
     Doctor(doctor::DoctorArgs),
     /// Live per-stage statistics of a running pipeline (refreshes in place).
     Top(top::TopArgs),
+    /// The suction-picking simulator: labelled datasets, one grasp as a picture, parameters.
+    Sim {
+        #[command(subcommand)]
+        cmd: sim_cmd::SimCommand,
+    },
+    /// Success rates of grasp methods on held-out simulated scenes (thesis Table 3.4).
+    Eval(sim_cmd::EvalArgs),
 }
 
 #[derive(Subcommand)]
@@ -199,7 +207,7 @@ pub fn load_config(args: &ConfigArgs) -> Result<Config, ConfigError> {
     Ok(cfg)
 }
 
-fn config_or_exit(args: &ConfigArgs) -> Result<Config, ExitCode> {
+pub fn config_or_exit(args: &ConfigArgs) -> Result<Config, ExitCode> {
     load_config(args).map_err(|e| {
         eprintln!("error: invalid configuration: {e}");
         ExitCode::from(EXIT_CONFIG)
@@ -310,5 +318,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Hil(a) => hil::hil(a),
         Command::Doctor(a) => doctor::doctor(a),
         Command::Top(a) => top::top(a),
+        Command::Sim { cmd } => sim_cmd::sim(cmd),
+        Command::Eval(a) => sim_cmd::eval(a),
     }
 }

@@ -36,6 +36,8 @@ pub enum CandidateSource {
 pub struct LabelledGrasp {
     /// Grid cell (row, col).
     pub cell: [u16; 2],
+    /// Camera pixel (u, v) of the cell centre (what `dynamo sim show --point` takes).
+    pub pixel: [f32; 2],
     /// Where it came from.
     pub source: CandidateSource,
     /// Analytic seal score at the cell.
@@ -144,7 +146,7 @@ impl Labeller {
         let mut labels = vec![UNLABELLED; GRID_CELLS];
         let mut grasps = Vec::with_capacity(cands.len());
         let target = ep.frame.target_id as u8;
-        for (k, (cell, source, seal_score)) in cands.into_iter().enumerate() {
+        for (cell, source, seal_score) in cands {
             let Some(g) = grasp_at_cell(ep, cell, self.normal_radius_m, seal_score) else {
                 continue;
             };
@@ -154,12 +156,13 @@ impl Labeller {
                 sim,
                 planner,
                 target,
-                attempt_seed(ep.scene_seed, k as u64),
+                attempt_seed(ep.scene_seed, cell as u64),
                 false,
             );
             labels[cell] = result.score;
             grasps.push(LabelledGrasp {
                 cell: [(cell / GRID) as u16, (cell % GRID) as u16],
+                pixel: [g.candidate.pixel_u, g.candidate.pixel_v],
                 source,
                 seal_score,
                 point_m: g.command.point_m.to_array(),
@@ -171,7 +174,8 @@ impl Labeller {
     }
 }
 
-/// The noise seed of attempt `k` on a scene.
+/// The noise seed of an attempt on a scene: labels use the cell index as `k`, so `sim show`
+/// replays a labelled attempt exactly; the evaluation uses `1_000_000 + attempt`.
 pub fn attempt_seed(scene_seed: u64, k: u64) -> u64 {
     scene_seed
         .wrapping_mul(0x9e37_79b9_7f4a_7c15)

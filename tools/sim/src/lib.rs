@@ -12,4 +12,6 @@ pub mod episode;
 pub mod eval;
 pub mod grasp;
 pub mod label;
+pub mod raster;
+pub mod show;
 pub mod world;

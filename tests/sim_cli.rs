@@ -1,0 +1,301 @@
+//! The simulator as a user runs it: deterministic sharded datasets, merge, `sim show`,
+//! `eval` outputs, and start-up errors that name the problem.
+
+mod common;
+
+use common::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dynamo_sim_{}_{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run_ok(args: &[&str]) -> String {
+    let out = dynamo().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{args:?}: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// FNV-1a of every file under `dir` by relative path (byte-level determinism check).
+fn hashes(dir: &Path) -> BTreeMap<String, u64> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+                for b in std::fs::read(&p).unwrap() {
+                    h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+                }
+                out.insert(p.strip_prefix(dir).unwrap().display().to_string(), h);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn same_seed_and_shard_give_byte_identical_datasets_and_shards_merge_to_the_whole() {
+    let root = tmpdir("determinism");
+    let (a, b, whole) = (root.join("a"), root.join("b"), root.join("whole"));
+    for d in [&a, &b] {
+        for shard in ["0/2", "1/2"] {
+            run_ok(&[
+                "sim",
+                "gen",
+                "--scenes",
+                "4",
+                "--seed",
+                "77",
+                "--shard",
+                shard,
+                "--jobs",
+                "2",
+                "--quiet",
+                "--out",
+                d.to_str().unwrap(),
+            ]);
+        }
+    }
+    let (ha, hb) = (hashes(&a), hashes(&b));
+    assert_eq!(ha.len(), 2 + 4 * 2, "{ha:?}");
+    assert_eq!(ha, hb, "two runs of the same seed and shards differ");
+    // One process, one thread, no shards: the same scene files and, once merged, the same
+    // entries.
+    run_ok(&[
+        "sim",
+        "gen",
+        "--scenes",
+        "4",
+        "--seed",
+        "77",
+        "--jobs",
+        "1",
+        "--quiet",
+        "--out",
+        whole.to_str().unwrap(),
+    ]);
+    let hw = hashes(&whole);
+    for (k, v) in &hw {
+        if k.starts_with("scenes") {
+            assert_eq!(
+                ha.get(k),
+                Some(v),
+                "{k} differs between sharded and whole runs"
+            );
+        }
+    }
+    let merged = run_ok(&["sim", "merge", a.to_str().unwrap()]);
+    assert!(merged.contains("4 scenes"), "{merged}");
+    let read = |p: PathBuf| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (m_a, m_w) = (
+        read(a.join("manifest.json")),
+        read(whole.join("manifest.json")),
+    );
+    assert_eq!(m_a["entries"], m_w["entries"]);
+    assert_eq!(m_a["seed_range"], serde_json::json!([77, 81]));
+    // Labels: -100 except at the grasps listed, which hold their scores.
+    let entry = &m_w["entries"][0];
+    let label = whole.join(entry["label"].as_str().unwrap());
+    let bytes = std::fs::read(label).unwrap();
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize + 10;
+    let vals: Vec<f32> = bytes[header_len..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    assert_eq!(vals.len(), 256 * 256);
+    let labelled = vals.iter().filter(|&&v| v != -100.0).count();
+    let grasps = entry["grasps"].as_array().unwrap();
+    assert_eq!(labelled, grasps.len());
+    for g in grasps {
+        let (r, c) = (
+            g["cell"][0].as_u64().unwrap(),
+            g["cell"][1].as_u64().unwrap(),
+        );
+        let v = vals[(r * 256 + c) as usize];
+        assert!((v as f64 - g["score"].as_f64().unwrap()).abs() < 1e-6);
+        assert!((0.0..=1.0).contains(&v));
+        assert_eq!(v > 0.0, g["outcome"] == "success");
+    }
+    // A missing shard is named.
+    std::fs::remove_file(b.join("manifest-001-of-002.json")).unwrap();
+    let out = dynamo()
+        .args(["sim", "merge", b.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing shards [1] of 2"));
+    let _ = std::fs::remove_dir_all(root);
+}
+
+#[test]
+fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
+    let root = tmpdir("badargs");
+    let sim = root.join("sim.toml");
+    std::fs::write(&sim, "[sim]\npush_force_n = 0.0\n").unwrap();
+    let out = dynamo()
+        .args(["sim", "gen", "--scenes", "2", "--out"])
+        .arg(root.join("ds"))
+        .arg("--sim")
+        .arg(&sim)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sim.push_force_n = 0"), "{err}");
+    assert!(!root.join("ds").exists(), "nothing may be written");
+    let out = dynamo()
+        .args(["sim", "gen", "--scenes", "2", "--shard", "2/2", "--out"])
+        .arg(root.join("ds"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--shard \"2/2\""));
+    // Evaluation seeds overlapping a training dataset are refused.
+    run_ok(&[
+        "sim",
+        "gen",
+        "--scenes",
+        "1",
+        "--seed",
+        "500",
+        "--quiet",
+        "--out",
+        root.join("train").to_str().unwrap(),
+    ]);
+    let out = dynamo()
+        .args(["eval", "--scenes", "3", "--seed", "499", "--train-dataset"])
+        .arg(root.join("train"))
+        .arg("--out")
+        .arg(root.join("ev"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("overlap the training seeds 500..501"), "{err}");
+    // A model method with a broken model fails before any scene.
+    let bad = root.join("bad.onnx");
+    std::fs::write(&bad, b"not a model").unwrap();
+    let out = dynamo()
+        .args([
+            "eval",
+            "--scenes",
+            "3",
+            "--methods",
+            "seal,model",
+            "--model",
+        ])
+        .arg(&bad)
+        .arg("--out")
+        .arg(root.join("ev"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("method model") && err.contains("bad.onnx"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(root);
+}
+
+#[test]
+fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
+    let root = tmpdir("eval");
+    let out = root.join("ev");
+    let text = run_ok(&[
+        "eval",
+        "--scenes",
+        "3",
+        "--grasps",
+        "2",
+        "--methods",
+        "centroid,seal",
+        "--seed",
+        "9000000",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        text.contains("| centroid |") && text.contains("| seal |"),
+        "{text}"
+    );
+    let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    for row in &rows[1..] {
+        let f: Vec<&str> = row.split(',').collect();
+        assert_eq!(f[4], "6", "3 scenes x 2 grasps: {row}");
+        let rate: f64 = f[6].parse().unwrap();
+        let successes: f64 = f[5].parse().unwrap();
+        assert!((rate - successes / 6.0).abs() < 1e-6, "{row}");
+        // Outcome counts add up to the picks.
+        let sum: u64 = f[9..].iter().map(|x| x.parse::<u64>().unwrap()).sum();
+        assert_eq!(sum, 6, "{row}");
+    }
+    let png = std::fs::read(out.join("eval.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!(
+        std::fs::read_to_string(out.join("eval-scenes.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        4
+    );
+    // One grasp as a picture, at the first labelled pixel of a one-scene dataset.
+    run_ok(&[
+        "sim",
+        "gen",
+        "--scenes",
+        "1",
+        "--seed",
+        "42",
+        "--quiet",
+        "--out",
+        root.join("ds").to_str().unwrap(),
+    ]);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("ds/manifest.json")).unwrap())
+            .unwrap();
+    let g = &m["entries"][0]["grasps"][0];
+    let (u, v) = (
+        g["pixel"][0].as_f64().unwrap(),
+        g["pixel"][1].as_f64().unwrap(),
+    );
+    let png_path = root.join("show.png");
+    let shown = run_ok(&[
+        "sim",
+        "show",
+        "--seed",
+        "42",
+        "--point",
+        &format!("{u}"),
+        &format!("{v}"),
+        "--json",
+        "--out",
+        png_path.to_str().unwrap(),
+    ]);
+    let j: serde_json::Value = serde_json::from_str(&shown).unwrap();
+    assert_eq!(j["cell"], g["cell"], "the pixel maps back to its cell");
+    assert_eq!(
+        j["result"]["outcome"], g["outcome"],
+        "show replays the labelled attempt"
+    );
+    assert_eq!(&std::fs::read(&png_path).unwrap()[1..4], b"PNG");
+    let _ = std::fs::remove_dir_all(root);
+}

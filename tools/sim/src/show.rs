@@ -1,0 +1,281 @@
+//! `dynamo sim show`: one grasp attempt as a picture for a human.
+//!
+//! Top row: the camera's view (depth as grey, the target tinted orange, other objects blue)
+//! at four moments of the attempt, cropped around the grasp pixel, with the cup's contact
+//! marked; below: commanded force, the force the seal needs now, and S_deform over time.
+
+use crate::config::SimConfig;
+use crate::episode::{grasp_at_cell, prepare, Episode};
+use crate::grasp::{GraspResult, TraceSample};
+use crate::label::{attempt, attempt_seed};
+use crate::raster::{Canvas, Rgb, BLACK, GREY, PALETTE};
+use crate::world::rotation_to_scene;
+use dynamo_capture::camera_model;
+use dynamo_capture::scene::{render, Noise, Scene};
+use dynamo_cluster::nearest_surface_cell;
+use dynamo_crop::CropScratch;
+use dynamo_pipeline::frames::GRID;
+use dynamo_reach::planner::ReachPlanner;
+use dynamo_rt_config::Config;
+use std::path::Path;
+
+/// Panel size of each camera view, pixels.
+const PANEL: (usize, usize) = (320, 240);
+
+/// What `show` produced.
+pub struct ShowResult {
+    /// The attempt.
+    pub result: GraspResult,
+    /// Grid cell used (row, col).
+    pub cell: (usize, usize),
+    /// Scene seed drawn.
+    pub scene_seed: u64,
+}
+
+fn scene_at(ep: &Episode, s: &TraceSample) -> Scene {
+    let mut scene = ep.settled.scene.clone();
+    for o in scene.objects.iter_mut() {
+        if let Some((_, p, q)) = s.poses.iter().find(|(id, _, _)| *id == o.id) {
+            o.position = glam::Vec3::from_array(*p);
+            o.rotation = rotation_to_scene(rapier3d::glamx::Quat::from_array(*q));
+        }
+    }
+    scene
+}
+
+fn tint(base: u8, c: Rgb) -> Rgb {
+    let b = base as u16;
+    [
+        ((b + c[0] as u16) / 2) as u8,
+        ((b + c[1] as u16) / 2) as u8,
+        ((b + c[2] as u16) / 2) as u8,
+    ]
+}
+
+/// Simulate the grasp at camera pixel (u, v) of scene `seed` and draw it into `out`.
+pub fn show(
+    cfg: &Config,
+    sim: &SimConfig,
+    seed: u64,
+    pixel: (f32, f32),
+    out: &Path,
+) -> Result<ShowResult, String> {
+    let mut planner = ReachPlanner::new(cfg);
+    let mut scratch = CropScratch::new();
+    let ep = prepare(cfg, sim, &planner, &mut scratch, seed).map_err(|e| e.to_string())?;
+    let (w, h) = (ep.frame.width as f32, ep.frame.height as f32);
+    if !(pixel.0 >= 0.0 && pixel.0 < w && pixel.1 >= 0.0 && pixel.1 < h) {
+        return Err(format!(
+            "--point {} {}: outside the {}x{} image",
+            pixel.0, pixel.1, w, h
+        ));
+    }
+    let (row, col) = ep.tensor.grid_to_pixel.cell(pixel.0, pixel.1);
+    let (r, c) = (row.round(), col.round());
+    if !(r >= 0.0 && c >= 0.0 && r < GRID as f32 && c < GRID as f32) {
+        return Err(format!(
+            "--point {} {}: outside the crop window around target {} (its cells cover pixels {:.0}..{:.0} x {:.0}..{:.0})",
+            pixel.0,
+            pixel.1,
+            ep.frame.target_id,
+            ep.tensor.grid_to_pixel.origin_u,
+            ep.tensor.grid_to_pixel.pixel(0.0, 255.0).0,
+            ep.tensor.grid_to_pixel.origin_v,
+            ep.tensor.grid_to_pixel.pixel(255.0, 0.0).1,
+        ));
+    }
+    let (r, c) = nearest_surface_cell(&ep.tensor, r as usize, c as usize).ok_or_else(|| {
+        format!(
+            "--point {} {}: no target surface within a few cells (target id {})",
+            pixel.0, pixel.1, ep.frame.target_id
+        )
+    })?;
+    let normal_radius = cfg.infer.normal_radius_m as f32;
+    let g = grasp_at_cell(&ep, r * GRID + c, normal_radius, 0.0)
+        .ok_or_else(|| format!("--point {} {}: no surface normal there", pixel.0, pixel.1))?;
+    let target = ep.frame.target_id as u8;
+    let result = attempt(
+        &ep,
+        &g,
+        sim,
+        &mut planner,
+        target,
+        attempt_seed(ep.scene_seed, (r * GRID + c) as u64),
+        true,
+    );
+    draw(cfg, &ep, &g.candidate, &result, out)?;
+    Ok(ShowResult {
+        result,
+        cell: (r, c),
+        scene_seed: ep.scene_seed,
+    })
+}
+
+fn draw(
+    cfg: &Config,
+    ep: &Episode,
+    cand: &dynamo_pipeline::frames::GraspCandidate,
+    result: &GraspResult,
+    out: &Path,
+) -> Result<(), String> {
+    let cam = camera_model(cfg, &ep.frame.joints_rad);
+    let chart_h = 260usize;
+    let header = 40usize;
+    let width = PANEL.0 * 4;
+    let mut canvas = Canvas::new(width, header + PANEL.1 + 24 + chart_h);
+    let title = format!(
+        "seed {}  target {}  pixel ({:.0}, {:.0})  ->  {}  score {:.2}  p_move {:.3}  S {:.2}  f {:.1} N",
+        ep.seed,
+        ep.frame.target_id,
+        cand.pixel_u,
+        cand.pixel_v,
+        result.outcome.name(),
+        result.score,
+        result.p_move,
+        result.s_deform,
+        result.force_n
+    );
+    canvas.text(8, 12, &title, BLACK, 2);
+    // Moments: first contact, thirds, last step (or the observation when no physics ran).
+    let samples: Vec<Option<&TraceSample>> = if result.trace.is_empty() {
+        vec![None]
+    } else {
+        let n = result.trace.len() - 1;
+        [0, n / 3, 2 * n / 3, n]
+            .iter()
+            .map(|&k| Some(&result.trace[k]))
+            .collect()
+    };
+    let (cu, cv) = (cand.pixel_u as i64, cand.pixel_v as i64);
+    let (ox, oy) = (cu - PANEL.0 as i64 / 2, cv - PANEL.1 as i64 / 2);
+    for (k, s) in samples.iter().enumerate() {
+        let scene = match s {
+            Some(s) => scene_at(ep, s),
+            None => ep.settled.scene.clone(),
+        };
+        let img = render(
+            &scene,
+            &cam,
+            Noise {
+                sigma_m: 0.0,
+                dropout: 0.0,
+            },
+            0,
+        );
+        let px = (k * PANEL.0) as i64;
+        for y in 0..PANEL.1 as i64 {
+            for x in 0..PANEL.0 as i64 {
+                let (u, v) = (ox + x, oy + y);
+                if u < 0 || v < 0 || u >= img.width as i64 || v >= img.height as i64 {
+                    continue;
+                }
+                let i = v as usize * img.width + u as usize;
+                let d = img.depth_m[i];
+                let g = if d > 0.0 {
+                    (255.0 * (1.0 - ((d - 0.3) / 0.6).clamp(0.0, 1.0))) as u8
+                } else {
+                    0
+                };
+                let col = match img.mask[i] {
+                    0 => [g, g, g],
+                    id if id as u32 == ep.frame.target_id => tint(g, PALETTE[1]),
+                    _ => tint(g, PALETTE[0]),
+                };
+                canvas.put(px + x, header as i64 + y, col);
+            }
+        }
+        // Grasp pixel.
+        let (mx, my) = (px + cu - ox, header as i64 + cv - oy);
+        canvas.line(mx - 8, my, mx + 8, my, [220, 0, 0], 2);
+        canvas.line(mx, my - 8, mx, my + 8, [220, 0, 0], 2);
+        let label = match s {
+            Some(s) => format!("t = {:.2} s", s.t_s),
+            None => "no contact".to_string(),
+        };
+        canvas.text(px + 6, (header + PANEL.1 + 6) as i64, &label, BLACK, 2);
+    }
+    // Force chart.
+    let top = (header + PANEL.1 + 24) as i64;
+    let (left, right, bottom) = (60i64, 60i64, 30i64);
+    let pw = width as i64 - left - right;
+    let ph = chart_h as i64 - bottom - 10;
+    let t_max = result.trace.last().map(|s| s.t_s).unwrap_or(1.0).max(0.05);
+    let f_max = result
+        .trace
+        .iter()
+        .map(|s| s.force_n.max(s.required_n))
+        .fold(1.0f32, f32::max)
+        * 1.1;
+    for k in 0..=5 {
+        let y = top + ph - ph * k / 5;
+        canvas.line(left, y, left + pw, y, GREY, 1);
+        canvas.text(
+            4,
+            y - 3,
+            &format!("{:.1}N", f_max * k as f32 / 5.0),
+            BLACK,
+            1,
+        );
+        canvas.text(
+            left + pw + 6,
+            y - 3,
+            &format!("S {:.1}", k as f32 / 5.0),
+            BLACK,
+            1,
+        );
+    }
+    canvas.line(left, top, left, top + ph, BLACK, 1);
+    canvas.line(left, top + ph, left + pw, top + ph, BLACK, 1);
+    canvas.text(left, top + ph + 10, "0 s", BLACK, 1);
+    canvas.text(
+        left + pw - 40,
+        top + ph + 10,
+        &format!("{t_max:.2} s"),
+        BLACK,
+        1,
+    );
+    let x_of = |t: f32| left + (pw as f32 * t / t_max) as i64;
+    let y_f = |f: f32| top + ph - (ph as f32 * (f / f_max)) as i64;
+    let y_s = |s: f32| top + ph - (ph as f32 * s.clamp(0.0, 1.0)) as i64;
+    for pair in result.trace.windows(2) {
+        let (a, b) = (&pair[0], &pair[1]);
+        canvas.line(
+            x_of(a.t_s),
+            y_f(a.force_n),
+            x_of(b.t_s),
+            y_f(b.force_n),
+            PALETTE[0],
+            2,
+        );
+        if a.required_n > 0.0 && b.required_n > 0.0 {
+            canvas.line(
+                x_of(a.t_s),
+                y_f(a.required_n),
+                x_of(b.t_s),
+                y_f(b.required_n),
+                PALETTE[1],
+                2,
+            );
+        }
+        canvas.line(
+            x_of(a.t_s),
+            y_s(a.s_deform),
+            x_of(b.t_s),
+            y_s(b.s_deform),
+            PALETTE[2],
+            1,
+        );
+    }
+    let legend = [
+        ("force", PALETTE[0]),
+        ("seal needs", PALETTE[1]),
+        ("S_deform (right axis)", PALETTE[2]),
+    ];
+    let mut lx = left + 10;
+    for (name, c) in legend {
+        canvas.rect(lx, top + 4, lx + 14, top + 12, c);
+        canvas.text(lx + 18, top + 4, name, BLACK, 1);
+        lx += 30 + Canvas::text_width(name, 1);
+    }
+    canvas.write_png(out)
+}
