@@ -123,3 +123,8 @@ fn seal_grasps_lie_on_the_target() {
 fn centroid_grasps_lie_on_the_target() {
     grasps_lie_on_target("centroid");
 }
+
+#[test]
+fn shipped_model_grasps_lie_on_the_target() {
+    grasps_lie_on_target("model");
+}

@@ -5,6 +5,7 @@
 //! - [`stages`]: crop vs the memory-bandwidth floor, cluster and seal map vs brute-force
 //!   DBSCAN, IK and the whole reach stage.
 
+pub mod infer;
 pub mod stages;
 pub mod transport;
 

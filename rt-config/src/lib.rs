@@ -354,8 +354,12 @@ pub enum Scorer {
 pub struct InferConfig {
     /// The affordance producer.
     pub scorer: Scorer,
-    /// ONNX file for `scorer = "model"`.
+    /// ONNX file for `scorer = "model"`; empty = the shipped model compiled into the binary
+    /// (models/dynamo_grasp_fast.onnx, see models/README.md).
     pub model_path: String,
+    /// Threads for tract's matrix multiplications (1 = single-threaded, the default: on the
+    /// shipped model a second thread does not pay; see `dynamo bench infer`).
+    pub threads: usize,
     /// Suction cup radius in metres (EPick with a 40 mm cup: 20 mm).
     pub cup_radius_m: f64,
     /// Suction cup height in metres, normalising the rim's depth spread in S_deform.
@@ -369,8 +373,9 @@ pub struct InferConfig {
 impl Default for InferConfig {
     fn default() -> Self {
         Self {
-            scorer: Scorer::Seal,
+            scorer: Scorer::Model,
             model_path: String::new(),
+            threads: 1,
             cup_radius_m: 0.020,
             cup_height_m: 0.023,
             normal_radius_m: 0.025,
@@ -686,12 +691,8 @@ impl Config {
                 "must be in (0, 90]",
             ));
         }
-        if i.scorer == Scorer::Model && i.model_path.is_empty() {
-            return Err(invalid(
-                "infer.model_path",
-                "\"\"",
-                "infer.scorer = \"model\" needs an ONNX file",
-            ));
+        if i.threads == 0 || i.threads > 64 {
+            return Err(invalid("infer.threads", i.threads, "must be in 1..=64"));
         }
         let k = &self.cluster;
         if !(k.threshold > 0.0 && k.threshold <= 1.0) {

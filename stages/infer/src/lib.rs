@@ -5,14 +5,22 @@
 //!   nearest the target mask's centroid; the cluster stage's argmax picks it;
 //! - `seal` — the DexNet-3.0-style analytic seal quality S_deform at every target cell
 //!   ([`seal`]), with normals from [`dynamo_crop::normals::NormalMap`];
-//! - `model` — a learned ONNX model run with tract ([`onnx`]), validated at start-up
-//!   (`infer.model_path`); no trained model ships yet, so the default stays `seal`.
+//! - `model` (the default) — a learned ONNX model run with tract ([`onnx`]), validated at
+//!   start-up: `infer.model_path`, or when empty the shipped DYNAMO-GRASP model compiled into
+//!   the binary ([`SHIPPED_MODEL_ONNX`], models/README.md).
 //!
 //! All producers share one interface ([`Scorer::score`]) so tools (`dynamo score`, the
 //! benchmarks, the simulator) run exactly the code the pipeline runs.
 
 pub mod onnx;
 pub mod seal;
+
+/// The shipped DYNAMO-GRASP affordance model (models/dynamo_grasp_fast.onnx), compiled in so
+/// the binary runs it wherever it is installed; `infer.model_path` overrides it.
+pub const SHIPPED_MODEL_ONNX: &[u8] = include_bytes!("../../../models/dynamo_grasp_fast.onnx");
+
+/// How the shipped model is named in messages.
+pub const SHIPPED_MODEL_NAME: &str = "models/dynamo_grasp_fast.onnx (built in)";
 
 use dynamo_crop::normals::NormalMap;
 use dynamo_pipeline::frames::{
@@ -73,9 +81,15 @@ impl Scorer {
     /// Build the configured scorer; fails (at start-up) for an unavailable backend.
     pub fn new(cfg: &InferConfig) -> Result<Self, PipelineError> {
         let model = match cfg.scorer {
-            ScorerKind::Model => Some(onnx::OnnxModel::load(std::path::Path::new(
-                &cfg.model_path,
-            ))?),
+            ScorerKind::Model if cfg.model_path.is_empty() => Some(onnx::OnnxModel::from_bytes(
+                SHIPPED_MODEL_ONNX,
+                std::path::Path::new(SHIPPED_MODEL_NAME),
+                cfg.threads,
+            )?),
+            ScorerKind::Model => Some(onnx::OnnxModel::load_with_threads(
+                std::path::Path::new(&cfg.model_path),
+                cfg.threads,
+            )?),
             _ => None,
         };
         Ok(Self {

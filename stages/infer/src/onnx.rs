@@ -18,6 +18,7 @@ use dynamo_pipeline::frames::{
 };
 use dynamo_pipeline::PipelineError;
 use std::path::Path;
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_hir::infer::Factoid;
 
@@ -27,6 +28,18 @@ pub struct OnnxModel {
     maps: usize,
     input_name: String,
     output_name: String,
+    /// tract's matmul executor for this model's runs (single-threaded unless asked).
+    executor: Executor,
+}
+
+/// How many threads tract's matrix multiplications may use (tract-linalg's multithread-mm;
+/// it only splits large products, so convolutions lowered to big matmuls gain most).
+pub fn executor_for(threads: usize) -> Executor {
+    if threads <= 1 {
+        Executor::SingleThread
+    } else {
+        Executor::multithread_with_name(threads, "dynamo-tract")
+    }
 }
 
 fn startup(path: &Path, what: impl std::fmt::Display) -> PipelineError {
@@ -44,13 +57,23 @@ fn shape_of(f: &InferenceFact) -> Option<Vec<usize>> {
 impl OnnxModel {
     /// Load and validate an ONNX file (see the module docs for every check).
     pub fn load(path: &Path) -> Result<Self, PipelineError> {
+        Self::load_with_threads(path, 1)
+    }
+
+    /// [`OnnxModel::load`] with `threads` for tract's matmuls.
+    pub fn load_with_threads(path: &Path, threads: usize) -> Result<Self, PipelineError> {
         let bytes =
             std::fs::read(path).map_err(|e| startup(path, format!("cannot read the file: {e}")))?;
+        Self::from_bytes(&bytes, path, threads)
+    }
+
+    /// Validate and prepare a model from its bytes; `path` names it in messages.
+    pub fn from_bytes(bytes: &[u8], path: &Path, threads: usize) -> Result<Self, PipelineError> {
         if bytes.is_empty() {
             return Err(startup(path, "the file is empty"));
         }
         let mut model = tract_onnx::onnx()
-            .model_for_read(&mut bytes.as_slice())
+            .model_for_read(&mut &bytes[..])
             .map_err(|e| {
                 startup(
                     path,
@@ -138,11 +161,12 @@ impl OnnxModel {
             maps,
             input_name,
             output_name,
+            executor: executor_for(threads),
         };
         for _ in 0..2 {
             let input = Tensor::zero::<f32>(&want_in).map_err(|e| startup(path, e))?;
-            m.state
-                .run(tvec!(input.into_tvalue()))
+            let (state, exec) = (&mut m.state, m.executor.clone());
+            multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
                 .map_err(|e| startup(path, format!("warm-up run failed: {e}")))?;
         }
         Ok(m)
@@ -163,9 +187,8 @@ impl OnnxModel {
         // tract consumes owned input tensors: one 1 MiB allocation + copy per frame.
         let input = Tensor::from_shape::<f32>(&[1, TENSOR_CHANNELS, GRID, GRID], &t.data)
             .map_err(|_| RejectReason::InferenceFailed)?;
-        let result = self
-            .state
-            .run(tvec!(input.into_tvalue()))
+        let (state, exec) = (&mut self.state, self.executor.clone());
+        let result = multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
             .map_err(|_| RejectReason::InferenceFailed)?;
         let maps = self.maps.min(MAX_MAPS);
         let view = result[0]

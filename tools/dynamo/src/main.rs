@@ -137,8 +137,19 @@ enum Command {
         #[command(subcommand)]
         cmd: sim_cmd::SimCommand,
     },
+    /// ONNX model tools: run a model under tract on saved crop tensors.
+    Model {
+        #[command(subcommand)]
+        cmd: ModelCommand,
+    },
     /// Success rates of grasp methods on held-out simulated scenes (thesis Table 3.4).
     Eval(sim_cmd::EvalArgs),
+}
+
+#[derive(Subcommand)]
+enum ModelCommand {
+    /// The model's maps under tract for crop tensors (.npy), e.g. to check an export.
+    Run(tools::ModelRunArgs),
 }
 
 #[derive(Subcommand)]
@@ -320,5 +331,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Top(a) => top::top(a),
         Command::Sim { cmd } => sim_cmd::sim(cmd),
         Command::Eval(a) => sim_cmd::eval(a),
+        Command::Model { cmd } => match cmd {
+            ModelCommand::Run(a) => tools::model_run(a),
+        },
     }
 }

@@ -300,6 +300,18 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
         summary.scenes as f64 / secs,
         rate / jobs as f64
     );
+    // Grasps that reached physics (not refused by the reach stage beforehand).
+    let refused: u64 = Outcome::ALL
+        .iter()
+        .zip(summary.outcomes)
+        .filter(|(o, _)| matches!(o, Outcome::Unreachable | Outcome::ArmCollision))
+        .map(|(_, n)| n)
+        .sum();
+    let physics = summary.grasps as u64 - refused;
+    println!(
+        "physics: {physics} grasps simulated after the reach check ({:.0} per second per core); {refused} refused by the reach stage",
+        physics as f64 / secs / jobs as f64
+    );
     println!("outcomes: {}", outcome_line(&summary.outcomes));
     println!("wrote {}", a.out.join(shard.manifest_name()).display());
     if shard.count == 1 {

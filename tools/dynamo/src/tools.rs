@@ -51,6 +51,30 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+    /// ONNX inference under tract (1 and N threads) and, if installed, onnxruntime.
+    Infer {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Models to time (default: models/dynamo_grasp_fast.onnx and
+        /// models/reference/dynamo_grasp_linformer.onnx).
+        #[arg(long = "model")]
+        models: Vec<PathBuf>,
+        /// Runs timed per model and setting.
+        #[arg(long, default_value_t = 50)]
+        iterations: usize,
+        /// Threads for the multithreaded rows.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Python with onnxruntime for the comparison rows (default: $DYNAMO_PYTHON or python3).
+        #[arg(long)]
+        python: Option<String>,
+        /// Skip onnxruntime.
+        #[arg(long)]
+        no_onnxruntime: bool,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
     /// IK per call and the reach stage per frame.
     Reach {
         #[command(flatten)]
@@ -62,6 +86,15 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// Default models of `dynamo bench infer`: the shipped model and the reference architecture.
+fn default_bench_models() -> Vec<PathBuf> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    vec![
+        root.join("dynamo_grasp_fast.onnx"),
+        root.join("reference/dynamo_grasp_linformer.onnx"),
+    ]
 }
 
 fn cfg_or_bail(args: &ConfigArgs) -> Result<dynamo_rt_config::Config> {
@@ -95,6 +128,51 @@ pub fn bench(what: BenchWhat) -> Result<ExitCode> {
             json,
         } => {
             let b = dynamo_bench::stages::cluster_bench(&cfg_or_bail(&config)?, iterations);
+            (
+                b.table(),
+                json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
+            )
+        }
+        BenchWhat::Infer {
+            config,
+            models,
+            iterations,
+            threads,
+            python,
+            no_onnxruntime,
+            json,
+        } => {
+            let cfg = cfg_or_bail(&config)?;
+            let paths = if models.is_empty() {
+                default_bench_models()
+            } else {
+                models
+            };
+            let mut list = Vec::new();
+            for p in paths {
+                let bytes =
+                    std::fs::read(&p).map_err(|e| anyhow!("--model {}: {e}", p.display()))?;
+                let name = p
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().to_string())
+                    .unwrap_or_default();
+                list.push(dynamo_bench::infer::BenchModel {
+                    name,
+                    path: p,
+                    bytes,
+                });
+            }
+            let py = python
+                .or_else(|| std::env::var("DYNAMO_PYTHON").ok())
+                .unwrap_or_else(|| "python3".into());
+            let b = dynamo_bench::infer::infer_bench(
+                &cfg,
+                &list,
+                iterations,
+                threads,
+                (!no_onnxruntime).then_some(py.as_str()),
+            )
+            .map_err(|e| anyhow!(e))?;
             (
                 b.table(),
                 json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
@@ -636,5 +714,59 @@ pub fn score(a: ScoreArgs) -> Result<ExitCode> {
             c.approach
         );
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dynamo model run`: the model's output under tract for saved crop tensors.
+#[derive(Args)]
+pub struct ModelRunArgs {
+    /// ONNX model (validated as at pipeline start-up).
+    #[arg(long)]
+    model: PathBuf,
+    /// Crop tensors, float32 .npy of shape (4, 256, 256) or (1, 4, 256, 256).
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Directory for the outputs (`<input stem>.out.npy`, shape (maps, 256, 256)).
+    #[arg(long)]
+    out_dir: PathBuf,
+    /// Threads for tract's matmuls.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+}
+
+/// `dynamo model run`
+pub fn model_run(a: ModelRunArgs) -> Result<ExitCode> {
+    let mut model = dynamo_infer::onnx::OnnxModel::load_with_threads(&a.model, a.threads)
+        .map_err(|e| anyhow!("{e}"))?;
+    std::fs::create_dir_all(&a.out_dir)
+        .with_context(|| format!("creating {}", a.out_dir.display()))?;
+    let mut t = boxed_zeroed::<CropTensor>();
+    let mut out = boxed_zeroed::<AffordanceMaps>();
+    for p in &a.inputs {
+        let (shape, data) =
+            dynamo_capture::recording::read_npy_f32(p).map_err(|e| anyhow!("{e}"))?;
+        let n: u64 = shape.iter().product();
+        if n as usize != TENSOR_CHANNELS * GRID_CELLS || data.len() != n as usize {
+            bail!(
+                "{}: shape {shape:?}; expected (4, 256, 256) or (1, 4, 256, 256) float32",
+                p.display()
+            );
+        }
+        t.data.copy_from_slice(&data);
+        model
+            .run(&t, &mut out)
+            .map_err(|r| anyhow!("{}: inference failed ({r:?})", p.display()))?;
+        let maps = model.map_count();
+        let stem = p.file_stem().unwrap_or_default().to_string_lossy();
+        let stem = stem.trim_end_matches(".input");
+        let dst = a.out_dir.join(format!("{stem}.out.npy"));
+        write_npy_f32(
+            &dst,
+            &[maps as u64, GRID as u64, GRID as u64],
+            &out.maps[..maps * GRID_CELLS],
+        )
+        .map_err(|e| anyhow!("{e}"))?;
+    }
+    println!("{} outputs in {}", a.inputs.len(), a.out_dir.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -170,16 +170,27 @@ pub fn ranked_candidates(
     )
 }
 
+/// One evaluation thread's preallocated state.
+struct Worker {
+    planner: ReachPlanner,
+    scratch: CropScratch,
+    states: Vec<MethodState>,
+    selector: Selector,
+}
+
 fn eval_scene(
     cfg: &Config,
     sim: &SimConfig,
     plan: &EvalPlan,
     index: usize,
-    planner: &mut ReachPlanner,
-    scratch: &mut CropScratch,
-    states: &mut [MethodState],
-    selector: &mut Selector,
+    w: &mut Worker,
 ) -> Result<SceneEval, String> {
+    let Worker {
+        planner,
+        scratch,
+        states,
+        selector,
+    } = w;
     let seed = plan.seed.wrapping_add(index as u64);
     let ep = prepare(cfg, sim, planner, scratch, seed).map_err(|e| e.to_string())?;
     let target = ep.frame.target_id as u8;
@@ -258,28 +269,22 @@ pub fn evaluate(
             .map(|_| {
                 s.spawn(|| {
                     let mut mine = Vec::new();
-                    let mut states = match method_states(cfg, &plan.methods) {
+                    let states = match method_states(cfg, &plan.methods) {
                         Ok(s) => s,
                         Err(e) => return vec![Err(e)],
                     };
-                    let mut planner = ReachPlanner::new(cfg);
-                    let mut scratch = CropScratch::new();
-                    let mut selector = Selector::new(&cfg.cluster);
+                    let mut worker = Worker {
+                        planner: ReachPlanner::new(cfg),
+                        scratch: CropScratch::new(),
+                        states,
+                        selector: Selector::new(&cfg.cluster),
+                    };
                     loop {
                         let index = next.fetch_add(1, Ordering::Relaxed);
                         if index >= plan.scenes {
                             break;
                         }
-                        mine.push(eval_scene(
-                            cfg,
-                            sim,
-                            plan,
-                            index,
-                            &mut planner,
-                            &mut scratch,
-                            &mut states,
-                            &mut selector,
-                        ));
+                        mine.push(eval_scene(cfg, sim, plan, index, &mut worker));
                         progress(done.fetch_add(1, Ordering::Relaxed) + 1);
                     }
                     mine

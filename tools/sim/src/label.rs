@@ -180,7 +180,7 @@ pub fn attempt_seed(scene_seed: u64, k: u64) -> u64 {
     scene_seed
         .wrapping_mul(0x9e37_79b9_7f4a_7c15)
         .wrapping_add(k.wrapping_mul(0xbf58_476d_1ce4_e5b9))
-        ^ 0x6772_6173_70
+        ^ 0x0067_7261_7370
 }
 
 /// Reachability, then physics.

@@ -220,10 +220,11 @@ pub fn bar_chart(title: &str, bars: &[(String, f64, f64)], path: &Path) -> Resul
         c.line(xm, ylo, xm, yhi, BLACK, 2);
         c.line(xm - 8, ylo, xm + 8, ylo, BLACK, 2);
         c.line(xm - 8, yhi, xm + 8, yhi, BLACK, 2);
+        // The value left of the whisker, just above the bar.
         let v = format!("{:.1}%", 100.0 * value);
         c.text(
-            xm - Canvas::text_width(&v, 2) / 2 + 12,
-            y(*value) - 20,
+            xm - 8 - Canvas::text_width(&v, 2),
+            y(*value) - 18,
             &v,
             BLACK,
             2,

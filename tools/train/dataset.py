@@ -1,0 +1,63 @@
+"""Loader for `dynamo sim gen` datasets (manifest.json + scenes/*.input.npy, *.label.npy).
+
+Everything is loaded into memory once (2000 scenes: 2.1 GB of inputs, 0.5 GB of labels),
+split by scene index: the last `val_fraction` of the indices are held out for validation.
+Augmentation (training only), as the original: smooth Gaussian-process-like noise on x, y,
+z (sigma drawn up to 3 mm, a 16x16 random field upsampled bilinearly), and a horizontal flip
+with its labels (x mirrored about the target's mean x).
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+UNLABELLED = -100.0
+
+
+def load(dataset_dir: Path, limit: int | None = None):
+    """Inputs (N, 4, 256, 256) float32, labels (N, 256, 256) float32, manifest entries."""
+    dataset_dir = Path(dataset_dir)
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    if manifest.get("format") != "dynamo-sim-dataset/1":
+        raise ValueError(f"{dataset_dir}/manifest.json: format {manifest.get('format')!r}")
+    entries = manifest["entries"][:limit] if limit else manifest["entries"]
+    n = len(entries)
+    x = np.empty((n, 4, 256, 256), np.float32)
+    y = np.empty((n, 256, 256), np.float32)
+    for i, e in enumerate(entries):
+        xi = np.load(dataset_dir / e["input"])
+        yi = np.load(dataset_dir / e["label"])
+        if xi.shape != (4, 256, 256) or yi.shape != (256, 256):
+            raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}")
+        x[i] = xi
+        y[i] = yi
+    return x, y, manifest, entries
+
+
+def split(n: int, val_fraction: float):
+    k = max(1, int(round(n * val_fraction)))
+    return np.arange(0, n - k), np.arange(n - k, n)
+
+
+def augment(x: torch.Tensor, y: torch.Tensor, gen: torch.Generator, max_sigma_m: float = 0.003):
+    """Noise and flips on a batch (in place on copies)."""
+    x = x.clone()
+    y = y.clone()
+    b = x.shape[0]
+    sigma = torch.rand(b, 1, 1, 1, generator=gen) * max_sigma_m
+    field = torch.randn(b, 3, 16, 16, generator=gen)
+    field = F.interpolate(field, size=(256, 256), mode="bilinear", align_corners=False)
+    valid = (x[:, 2:3] > 0).float()
+    x[:, 0:3] += field * sigma * valid
+    flip = torch.rand(b, generator=gen) < 0.5
+    if flip.any():
+        xf = torch.flip(x[flip], dims=[-1])
+        mask = xf[:, 3:4]
+        mean_x = (xf[:, 0:1] * mask).sum(dim=(2, 3), keepdim=True) / mask.sum(dim=(2, 3), keepdim=True).clamp(min=1)
+        xf[:, 0:1] = torch.where(valid[flip].flip(-1) > 0, 2 * mean_x - xf[:, 0:1], xf[:, 0:1])
+        x[flip] = xf
+        y[flip] = torch.flip(y[flip], dims=[-1])
+    return x, y

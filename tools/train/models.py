@@ -1,0 +1,180 @@
+"""Affordance networks: the DYNAMO-GRASP reference and the variant dynamo-rt ships.
+
+Both take the crop stage's tensor (N, 4, 256, 256: x, y, z in metres in the camera frame,
+target mask) and return (N, 1, 256, 256) grasp affordance in [0, 1].
+
+- ``DynamoGraspLinformer``: the architecture the original repository trained (FACTS.md
+  section 1): 16x16 patches, Linformer encoder (dim 128, depth 12, 8 heads, k = 64), CLS-token
+  head decoded by three transposed convolutions. About 3 M parameters.
+- ``FastAffordanceNet``: what we ship. A strided convolutional encoder to 1/16 resolution
+  (receptive field ~190 cells, i.e. the whole object in the 0.30 m window), one skip at 1/8,
+  and a DepthToSpace (PixelShuffle) decoder that predicts each 8x8 output block from one
+  feature vector, so no convolution runs at full resolution (FACTS.md section 7: tract's cost
+  is in full-resolution convolutions and resizes).
+"""
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# Fixed input normalisation (metres -> ~unit range); part of the exported graph.
+XY_SCALE_M = 0.1
+Z_CENTRE_M = 0.5
+Z_SCALE_M = 0.1
+
+
+def normalise(x: torch.Tensor) -> torch.Tensor:
+    xy = x[:, 0:2] / XY_SCALE_M
+    z = (x[:, 2:3] - Z_CENTRE_M) / Z_SCALE_M
+    return torch.cat([xy, z, x[:, 3:4]], dim=1)
+
+
+def conv_bn(cin, cout, stride=1, dilation=1):
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class FastAffordanceNet(nn.Module):
+    """Strided conv encoder, one skip, DepthToSpace decoder. ``width`` scales all channels."""
+
+    def __init__(self, width: int = 16):
+        super().__init__()
+        w = width
+        self.stem = conv_bn(4, w, stride=2)  # 128
+        self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
+        self.enc2 = nn.Sequential(conv_bn(2 * w, 3 * w, stride=2), conv_bn(3 * w, 3 * w))  # 32
+        self.enc3 = nn.Sequential(
+            conv_bn(3 * w, 4 * w, stride=2),  # 16
+            conv_bn(4 * w, 4 * w, dilation=2),
+            conv_bn(4 * w, 4 * w, dilation=2),
+        )
+        # 1/16 -> 1/8: 4w channels -> w channels at twice the resolution.
+        self.up = nn.PixelShuffle(2)
+        self.fuse = conv_bn(w + 3 * w, 3 * w)
+        # 1/8 -> full: each feature predicts its 8x8 block.
+        self.head = nn.Conv2d(3 * w, 64, 1)
+        self.to_full = nn.PixelShuffle(8)
+
+    def forward(self, x):
+        mask = x[:, 3:4]
+        h = normalise(x)
+        h = self.stem(h)
+        h = self.enc1(h)
+        s8 = self.enc2(h)
+        h = self.enc3(s8)
+        h = torch.cat([self.up(h), s8], dim=1)
+        h = self.fuse(h)
+        logits = self.to_full(self.head(h))
+        return torch.sigmoid(logits) * mask
+
+
+class LinformerSelfAttention(nn.Module):
+    """Multi-head attention with keys and values projected from n tokens to k (Linformer)."""
+
+    def __init__(self, dim, seq_len, heads=8, k=64):
+        super().__init__()
+        self.heads = heads
+        self.dim_head = dim // heads
+        self.to_q = nn.Linear(dim, dim, bias=False)
+        self.to_k = nn.Linear(dim, dim, bias=False)
+        self.to_v = nn.Linear(dim, dim, bias=False)
+        self.proj_k = nn.Parameter(torch.randn(seq_len, k) / k**0.5)
+        self.proj_v = nn.Parameter(torch.randn(seq_len, k) / k**0.5)
+        self.to_out = nn.Linear(dim, dim)
+
+    def forward(self, x):
+        b, n, d = x.shape
+        h, dh = self.heads, self.dim_head
+        q = self.to_q(x)
+        # (b, n, d) -> (b, k, d) along the sequence.
+        kp = torch.einsum("bnd,nk->bkd", self.to_k(x), self.proj_k)
+        vp = torch.einsum("bnd,nk->bkd", self.to_v(x), self.proj_v)
+        q = q.reshape(b, n, h, dh).transpose(1, 2)
+        kp = kp.reshape(b, -1, h, dh).transpose(1, 2)
+        vp = vp.reshape(b, -1, h, dh).transpose(1, 2)
+        att = torch.softmax(q @ kp.transpose(-1, -2) / dh**0.5, dim=-1)
+        out = (att @ vp).transpose(1, 2).reshape(b, n, d)
+        return self.to_out(out)
+
+
+class LinformerBlock(nn.Module):
+    def __init__(self, dim, seq_len, heads, k):
+        super().__init__()
+        self.n1 = nn.LayerNorm(dim)
+        self.att = LinformerSelfAttention(dim, seq_len, heads, k)
+        self.n2 = nn.LayerNorm(dim)
+        self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+
+    def forward(self, x):
+        x = x + self.att(self.n1(x))
+        return x + self.ff(self.n2(x))
+
+
+class DynamoGraspLinformer(nn.Module):
+    """The original DYNAMO-GRASP network (FACTS.md section 1)."""
+
+    def __init__(self, dim=128, depth=12, heads=8, k=64, patch=16):
+        super().__init__()
+        self.patch = patch
+        n = (256 // patch) ** 2 + 1
+        pd = patch * patch * 4
+        self.embed = nn.Sequential(nn.LayerNorm(pd), nn.Linear(pd, dim), nn.LayerNorm(dim))
+        self.cls = nn.Parameter(torch.zeros(1, 1, dim))
+        self.pos = nn.Parameter(torch.randn(1, n, dim) * 0.02)
+        self.blocks = nn.ModuleList([LinformerBlock(dim, n, heads, k) for _ in range(depth)])
+        self.head_norm = nn.LayerNorm(dim)
+        self.head_fc = nn.Linear(dim, 1024)
+
+        def up(cin, cout, last=False):
+            layers = [nn.ConvTranspose2d(cin, cout, 3, stride=2, padding=1, output_padding=1)]
+            if not last:
+                layers += [nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+            return nn.Sequential(*layers)
+
+        self.decoder = nn.Sequential(up(1, 64), up(64, 32), up(32, 1, last=True))
+
+    def forward(self, x):
+        b = x.shape[0]
+        p = self.patch
+        # (b, 4, 256, 256) -> (b, 256 patches, p*p*4)
+        t = x.reshape(b, 4, 256 // p, p, 256 // p, p).permute(0, 2, 4, 3, 5, 1)
+        t = t.reshape(b, (256 // p) ** 2, p * p * 4)
+        t = self.embed(t)
+        t = torch.cat([self.cls.expand(b, -1, -1), t], dim=1) + self.pos
+        for blk in self.blocks:
+            t = blk(t)
+        c = F.relu(self.head_fc(self.head_norm(t[:, 0])))
+        return torch.sigmoid(self.decoder(c.reshape(b, 1, 32, 32)))
+
+
+def build(name: str, width: int = 16) -> nn.Module:
+    if name == "fast":
+        return FastAffordanceNet(width)
+    if name == "reference":
+        return DynamoGraspLinformer()
+    raise ValueError(f"unknown architecture {name!r} (fast, reference)")
+
+
+def macs(model: nn.Module) -> int:
+    """Multiply-accumulates of one 1x4x256x256 forward pass (convolutions and linears)."""
+    total = 0
+
+    def hook(mod, inp, out):
+        nonlocal total
+        if isinstance(mod, nn.Conv2d):
+            total += out.numel() * mod.in_channels // mod.groups * mod.kernel_size[0] * mod.kernel_size[1]
+        elif isinstance(mod, nn.ConvTranspose2d):
+            total += inp[0].numel() * mod.out_channels * mod.kernel_size[0] * mod.kernel_size[1]
+        elif isinstance(mod, nn.Linear):
+            total += out.numel() * mod.in_features
+
+    hs = [m.register_forward_hook(hook) for m in model.modules()]
+    with torch.no_grad():
+        model.eval()
+        model(torch.zeros(1, 4, 256, 256))
+    for h in hs:
+        h.remove()
+    return total

@@ -1,0 +1,192 @@
+"""Train an affordance network on a `dynamo sim gen` dataset and export it to ONNX.
+
+    python tools/train/train.py --data data/train2000 --arch fast --width 12 --epochs 20 \
+        --out runs/fast12 [--export models/dynamo_grasp_fast.onnx]
+
+Loss: the thesis' L_Ymax, the mean squared error over the `--top-k` (15) labelled pixels the
+network currently scores highest, per sample; `--all-weight` adds that fraction of the MSE
+over every labelled pixel (0 = pure L_Ymax). Seeds are fixed (`--seed`); PyTorch runs
+deterministically on the CPU. After training: ONNX export, onnxruntime-vs-PyTorch and
+tract-vs-PyTorch agreement on held-out samples (tract through `dynamo model run`), and a
+metrics.json with the curve, timings and the checks.
+"""
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import dataset  # noqa: E402
+import export as exporter  # noqa: E402
+import models  # noqa: E402
+
+
+def l_ymax(pred: torch.Tensor, label: torch.Tensor, top_k: int, all_weight: float) -> torch.Tensor:
+    """L_Ymax over (B, 1, H, W) predictions and (B, H, W) labels (-100 = unlabelled)."""
+    p = pred.flatten(1)
+    y = label.flatten(1)
+    labelled = y != dataset.UNLABELLED
+    scores = torch.where(labelled, p.detach(), torch.full_like(p, -1.0))
+    k = min(top_k, p.shape[1])
+    idx = scores.topk(k, dim=1).indices
+    sel = labelled.gather(1, idx)
+    err = (p.gather(1, idx) - y.gather(1, idx)) ** 2
+    loss = (err * sel).sum() / sel.sum().clamp(min=1)
+    if all_weight > 0:
+        all_err = ((p - torch.where(labelled, y, torch.zeros_like(y))) ** 2) * labelled
+        loss = loss + all_weight * all_err.sum() / labelled.sum().clamp(min=1)
+    return loss
+
+
+def pick_quality(pred: np.ndarray, label: np.ndarray) -> float:
+    """Mean label of the best-scored labelled pixel per sample (what a top-1 pick earns)."""
+    vals = []
+    for p, y in zip(pred.reshape(len(pred), -1), label.reshape(len(label), -1)):
+        lab = y != dataset.UNLABELLED
+        if lab.any():
+            vals.append(float(y[lab][np.argmax(p[lab])]))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def predict(model, x: np.ndarray, batch: int = 16) -> np.ndarray:
+    model.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            out.append(model(torch.from_numpy(x[i : i + batch])).numpy())
+    return np.concatenate(out)
+
+
+def tract_check(dynamo: Path, onnx_path: Path, model, x: np.ndarray) -> float | None:
+    """Max |tract - PyTorch| over `x`, or None when the dynamo binary is missing."""
+    if not dynamo.exists():
+        return None
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        paths = []
+        for i, xi in enumerate(x):
+            p = d / f"s{i}.input.npy"
+            np.save(p, xi)
+            paths.append(str(p))
+        subprocess.run(
+            [str(dynamo), "model", "run", "--model", str(onnx_path), "--out-dir", str(d / "out"), *paths],
+            check=True,
+            capture_output=True,
+        )
+        ref = predict(model, x)
+        worst = 0.0
+        for i in range(len(x)):
+            got = np.load(d / "out" / f"s{i}.out.npy")
+            worst = max(worst, float(np.abs(got - ref[i]).max()))
+        return worst
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--arch", default="fast", choices=["fast", "reference"])
+    ap.add_argument("--width", type=int, default=12)
+    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--gamma", type=float, default=0.7, help="StepLR factor")
+    ap.add_argument("--step", type=int, default=4, help="StepLR period, epochs")
+    ap.add_argument("--top-k", type=int, default=15)
+    ap.add_argument("--all-weight", type=float, default=0.25)
+    ap.add_argument("--val-fraction", type=float, default=0.05)
+    ap.add_argument("--limit", type=int, help="use only the first N scenes")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = all CPUs)")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--export", type=Path, help="also write the ONNX model here")
+    ap.add_argument("--dynamo", type=Path, default=Path("target/release/dynamo"))
+    args = ap.parse_args()
+
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    torch.use_deterministic_algorithms(True)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    t0 = time.time()
+    x, y, manifest, entries = dataset.load(args.data, args.limit)
+    tr, va = dataset.split(len(x), args.val_fraction)
+    print(f"{len(x)} scenes ({len(tr)} train, {len(va)} val), loaded in {time.time() - t0:.0f} s", flush=True)
+
+    model = models.build(args.arch, args.width)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.step, gamma=args.gamma)
+    gen = torch.Generator().manual_seed(args.seed)
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    curve = []
+    train_start = time.time()
+    for epoch in range(args.epochs):
+        model.train()
+        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+        total, batches = 0.0, 0
+        e0 = time.time()
+        for i in range(0, len(perm), args.batch):
+            idx = perm[i : i + args.batch]
+            xb, yb = dataset.augment(xt[idx], yt[idx], gen)
+            loss = l_ymax(model(xb), yb, args.top_k, args.all_weight)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item()
+            batches += 1
+        sched.step()
+        pv = predict(model, x[va])
+        with torch.no_grad():
+            val_loss = float(l_ymax(torch.from_numpy(pv), yt[va], args.top_k, 0.0))
+        q = pick_quality(pv, y[va])
+        curve.append({"epoch": epoch + 1, "train_loss": total / batches, "val_l_ymax": val_loss,
+                      "val_pick_quality": q, "epoch_s": time.time() - e0})
+        print(f"epoch {epoch + 1}/{args.epochs} train {total / batches:.4f} val L_Ymax {val_loss:.4f} "
+              f"val top-1 pick label {q:.3f} ({time.time() - e0:.0f} s)", flush=True)
+    train_s = time.time() - train_start
+
+    # Baselines on the same validation scenes: the seal scorer's best labelled cell, and the
+    # best and mean labels (what an oracle and a random labelled pick would earn).
+    seal_q, best, mean = [], [], []
+    for i in va:
+        g = entries[i]["grasps"]
+        if g:
+            seal_q.append(max(g, key=lambda r: r["seal_score"])["score"])
+            best.append(max(r["score"] for r in g))
+            mean.append(float(np.mean([r["score"] for r in g])))
+    weights = args.out / "weights.pt"
+    torch.save(model.state_dict(), weights)
+    report = {
+        "arch": args.arch, "width": args.width, "args": {k: str(v) for k, v in vars(args).items()},
+        "parameters": sum(p.numel() for p in model.parameters()), "macs": models.macs(model),
+        "scenes": len(x), "train_scenes": len(tr), "val_scenes": len(va),
+        "dataset_seed_range": manifest["seed_range"], "train_seconds": train_s,
+        "hardware": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+        "torch": torch.__version__, "curve": curve,
+        "val_pick_quality": {"model": curve[-1]["val_pick_quality"], "seal_best_cell": float(np.mean(seal_q)),
+                              "oracle": float(np.mean(best)), "random_labelled": float(np.mean(mean))},
+    }
+    if args.export:
+        exporter.export(model, args.export)
+        sample = x[va[: min(8, len(va))]]
+        report["onnxruntime_max_abs_diff"] = exporter.onnxruntime_max_diff(model, args.export, sample)
+        report["tract_max_abs_diff"] = tract_check(args.dynamo, args.export, model, sample)
+        print(f"exported {args.export}: onnxruntime max |diff| {report['onnxruntime_max_abs_diff']:.2e}, "
+              f"tract max |diff| {report['tract_max_abs_diff']}")
+    (args.out / "metrics.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report["val_pick_quality"]), f"trained in {train_s:.0f} s")
+    ok = all(report.get(k) is None or report[k] <= 1e-4 for k in ["onnxruntime_max_abs_diff", "tract_max_abs_diff"])
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
