@@ -37,12 +37,12 @@ impl StageBench {
     /// A table for a terminal.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "{:<44} {:>7} {:>10} {:>10} {:>10}\n",
+            "{:<48} {:>7} {:>10} {:>10} {:>10}\n",
             "timing", "count", "p50_us", "p99_us", "max_us"
         );
         for t in &self.timings {
             s.push_str(&format!(
-                "{:<44} {:>7} {:>10.2} {:>10.2} {:>10.1}\n",
+                "{:<48} {:>7} {:>10.2} {:>10.2} {:>10.1}\n",
                 t.name, t.latency.count, t.latency.p50_us, t.latency.p99_us, t.latency.max_us
             ));
         }
