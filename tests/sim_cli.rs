@@ -25,6 +25,15 @@ fn run_ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// `dynamo sim gen --scenes N --seed S --quiet --out OUT` plus `extra` arguments.
+fn gen(out: &Path, scenes: usize, seed: u64, extra: &[&str]) {
+    let (n, s) = (scenes.to_string(), seed.to_string());
+    let mut args = vec!["sim", "gen", "--scenes", &n, "--seed", &s, "--quiet"];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    run_ok(&args);
+}
+
 /// FNV-1a of every file under `dir` by relative path (byte-level determinism check).
 fn hashes(dir: &Path) -> BTreeMap<String, u64> {
     let mut out = BTreeMap::new();
@@ -52,21 +61,7 @@ fn same_seed_and_shard_give_byte_identical_datasets_and_shards_merge_to_the_whol
     let (a, b, whole) = (root.join("a"), root.join("b"), root.join("whole"));
     for d in [&a, &b] {
         for shard in ["0/2", "1/2"] {
-            run_ok(&[
-                "sim",
-                "gen",
-                "--scenes",
-                "4",
-                "--seed",
-                "77",
-                "--shard",
-                shard,
-                "--jobs",
-                "2",
-                "--quiet",
-                "--out",
-                d.to_str().unwrap(),
-            ]);
+            gen(d, 4, 77, &["--shard", shard, "--jobs", "2"]);
         }
     }
     let (ha, hb) = (hashes(&a), hashes(&b));
@@ -74,19 +69,7 @@ fn same_seed_and_shard_give_byte_identical_datasets_and_shards_merge_to_the_whol
     assert_eq!(ha, hb, "two runs of the same seed and shards differ");
     // One process, one thread, no shards: the same scene files and, once merged, the same
     // entries.
-    run_ok(&[
-        "sim",
-        "gen",
-        "--scenes",
-        "4",
-        "--seed",
-        "77",
-        "--jobs",
-        "1",
-        "--quiet",
-        "--out",
-        whole.to_str().unwrap(),
-    ]);
+    gen(&whole, 4, 77, &["--jobs", "1"]);
     let hw = hashes(&whole);
     for (k, v) in &hw {
         if k.starts_with("scenes") {
@@ -166,17 +149,7 @@ fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shard \"2/2\""));
     // Evaluation seeds overlapping a training dataset are refused.
-    run_ok(&[
-        "sim",
-        "gen",
-        "--scenes",
-        "1",
-        "--seed",
-        "500",
-        "--quiet",
-        "--out",
-        root.join("train").to_str().unwrap(),
-    ]);
+    gen(&root.join("train"), 1, 500, &[]);
     let out = dynamo()
         .args(["eval", "--scenes", "3", "--seed", "499", "--train-dataset"])
         .arg(root.join("train"))
@@ -258,17 +231,7 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
         4
     );
     // One grasp as a picture, at the first labelled pixel of a one-scene dataset.
-    run_ok(&[
-        "sim",
-        "gen",
-        "--scenes",
-        "1",
-        "--seed",
-        "42",
-        "--quiet",
-        "--out",
-        root.join("ds").to_str().unwrap(),
-    ]);
+    gen(&root.join("ds"), 1, 42, &[]);
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(root.join("ds/manifest.json")).unwrap())
             .unwrap();

@@ -58,6 +58,21 @@ pub enum SimCommand {
     },
 }
 
+/// What every batch command (gen, eval) takes: threads, progress, configurations.
+#[derive(Args)]
+pub struct BatchArgs {
+    /// Worker threads (default: the CPUs this process may use).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// No progress output.
+    #[arg(long)]
+    quiet: bool,
+    #[command(flatten)]
+    config: ConfigArgs,
+    #[command(flatten)]
+    sim: SimFileArgs,
+}
+
 /// `dynamo sim gen`.
 #[derive(Args)]
 pub struct GenArgs {
@@ -73,16 +88,8 @@ pub struct GenArgs {
     /// This process's shard, I/K (scenes with index % K == I).
     #[arg(long, default_value = "0/1")]
     shard: String,
-    /// Worker threads (default: the CPUs this process may use).
-    #[arg(long)]
-    jobs: Option<usize>,
-    /// No progress output.
-    #[arg(long)]
-    quiet: bool,
     #[command(flatten)]
-    config: ConfigArgs,
-    #[command(flatten)]
-    sim: SimFileArgs,
+    run: BatchArgs,
 }
 
 /// `dynamo sim show`.
@@ -130,16 +137,8 @@ pub struct EvalArgs {
     /// Directory for eval.md, eval.csv, eval-scenes.csv, eval.png.
     #[arg(long, default_value = "eval-out")]
     out: PathBuf,
-    /// Worker threads (default: the CPUs this process may use).
-    #[arg(long)]
-    jobs: Option<usize>,
-    /// No progress output.
-    #[arg(long)]
-    quiet: bool,
     #[command(flatten)]
-    config: ConfigArgs,
-    #[command(flatten)]
-    sim: SimFileArgs,
+    run: BatchArgs,
 }
 
 fn default_jobs() -> usize {
@@ -255,11 +254,11 @@ fn outcome_line(counts: &[u64; 8]) -> String {
 }
 
 fn gen(a: GenArgs) -> Result<ExitCode> {
-    let cfg = match config_or_exit(&a.config) {
+    let cfg = match config_or_exit(&a.run.config) {
         Ok(c) => c,
         Err(code) => return Ok(code),
     };
-    let sim = match a.sim.load() {
+    let sim = match a.run.sim.load() {
         Ok(s) => s,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -273,7 +272,7 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
             return Ok(ExitCode::from(crate::EXIT_CONFIG));
         }
     };
-    let jobs = a.jobs.unwrap_or_else(default_jobs).max(1);
+    let jobs = a.run.jobs.unwrap_or_else(default_jobs).max(1);
     let plan = GenPlan {
         scenes: a.scenes,
         seed: a.seed,
@@ -282,7 +281,7 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
         jobs,
     };
     let mine = shard.scenes(a.scenes).len();
-    let progress = Progress::new(mine, "scenes", a.quiet);
+    let progress = Progress::new(mine, "scenes", a.run.quiet);
     let t0 = Instant::now();
     let summary = dataset::generate(&cfg, &sim, &plan, &|done, grasps| {
         progress.update(done, &format!("{grasps} grasps"));
@@ -399,7 +398,7 @@ fn write(path: &Path, text: &str) -> Result<()> {
 
 /// `dynamo eval`.
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
-    let mut cfg = match config_or_exit(&a.config) {
+    let mut cfg = match config_or_exit(&a.run.config) {
         Ok(c) => c,
         Err(code) => return Ok(code),
     };
@@ -407,7 +406,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         eprintln!("error: {msg}");
         Ok(ExitCode::from(crate::EXIT_CONFIG))
     };
-    let sim = match a.sim.load() {
+    let sim = match a.run.sim.load() {
         Ok(s) => s,
         Err(e) => return config_error(format!("{e:#}")),
     };
@@ -434,9 +433,9 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         grasps: a.grasps,
         seed: a.seed,
         methods,
-        jobs: a.jobs.unwrap_or_else(default_jobs).max(1),
+        jobs: a.run.jobs.unwrap_or_else(default_jobs).max(1),
     };
-    let progress = Progress::new(a.scenes, "scenes", a.quiet);
+    let progress = Progress::new(a.scenes, "scenes", a.run.quiet);
     let t0 = Instant::now();
     let scenes = match eval::evaluate(&cfg, &sim, &plan, &|d| progress.update(d, "")) {
         Ok(s) => s,
