@@ -25,6 +25,13 @@ fn run_ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Run a command that must be refused at start-up (exit 2); its stderr.
+fn refused(args: &[&str]) -> String {
+    let out = dynamo().args(args).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{args:?}");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 /// `dynamo sim gen --scenes N --seed S --quiet --out OUT` plus `extra` arguments.
 fn gen(out: &Path, scenes: usize, seed: u64, extra: &[&str]) {
     let (n, s) = (scenes.to_string(), seed.to_string());
@@ -150,35 +157,34 @@ fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--shard \"2/2\""));
     // Evaluation seeds overlapping a training dataset are refused.
     gen(&root.join("train"), 1, 500, &[]);
-    let out = dynamo()
-        .args(["eval", "--scenes", "3", "--seed", "499", "--train-dataset"])
-        .arg(root.join("train"))
-        .arg("--out")
-        .arg(root.join("ev"))
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    let ev = root.join("ev");
+    let train = root.join("train");
+    let err = refused(&[
+        "eval",
+        "--scenes",
+        "3",
+        "--seed",
+        "499",
+        "--train-dataset",
+        train.to_str().unwrap(),
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
     assert!(err.contains("overlap the training seeds 500..501"), "{err}");
     // A model method with a broken model fails before any scene.
     let bad = root.join("bad.onnx");
     std::fs::write(&bad, b"not a model").unwrap();
-    let out = dynamo()
-        .args([
-            "eval",
-            "--scenes",
-            "3",
-            "--methods",
-            "seal,model",
-            "--model",
-        ])
-        .arg(&bad)
-        .arg("--out")
-        .arg(root.join("ev"))
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = refused(&[
+        "eval",
+        "--scenes",
+        "3",
+        "--methods",
+        "seal,model",
+        "--model",
+        bad.to_str().unwrap(),
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
     assert!(
         err.contains("method model") && err.contains("bad.onnx"),
         "{err}"
