@@ -237,10 +237,25 @@ pub fn sim(cmd: SimCommand) -> Result<ExitCode> {
         SimCommand::Config { sim } => {
             let c = sim.load()?;
             let mut t = toml::Table::new();
-            t.insert("sim".into(), toml::Value::try_from(&c)?);
+            let mut v = toml::Value::try_from(&c)?;
+            shortest_f32(&mut v);
+            t.insert("sim".into(), v);
             print!("{}", toml::to_string_pretty(&t)?);
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// The simulator's parameters are f32; TOML widens them to f64 (0.1 -> 0.10000000149011612).
+/// Print each as the shortest decimal that reads back as the same f32.
+fn shortest_f32(v: &mut toml::Value) {
+    match v {
+        toml::Value::Float(f) => {
+            *f = format!("{}", *f as f32).parse().unwrap_or(*f);
+        }
+        toml::Value::Array(a) => a.iter_mut().for_each(shortest_f32),
+        toml::Value::Table(t) => t.iter_mut().for_each(|(_, x)| shortest_f32(x)),
+        _ => {}
     }
 }
 
