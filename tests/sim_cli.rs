@@ -203,20 +203,19 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
         "--grasps",
         "2",
         "--methods",
-        "centroid,seal",
+        "centroid,seal,model",
         "--seed",
         "9000000",
         "--quiet",
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(
-        text.contains("| centroid |") && text.contains("| seal |"),
-        "{text}"
-    );
+    for m in ["centroid", "seal", "model"] {
+        assert!(text.contains(&format!("| {m} |")), "{text}");
+    }
     let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
-    assert_eq!(rows.len(), 3, "{csv}");
+    assert_eq!(rows.len(), 4, "{csv}");
     for row in &rows[1..] {
         let f: Vec<&str> = row.split(',').collect();
         assert_eq!(f[4], "6", "3 scenes x 2 grasps: {row}");
