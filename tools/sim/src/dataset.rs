@@ -127,7 +127,7 @@ pub struct SceneRecord {
     pub outcomes: [u64; 8],
 }
 
-fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp]) -> Value {
+fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp], counts: &[u64; 8]) -> Value {
     let objects = ep
         .settled
         .scene
@@ -153,10 +153,9 @@ fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp]) -> Value {
             }
         })
         .collect();
-    let counts = outcome_counts(grasps.iter().map(|g| &g.result));
     let outcomes = Outcome::ALL
         .iter()
-        .zip(counts)
+        .zip(counts.iter().copied())
         .map(|(o, n)| (o.name().to_string(), Value::from(n)))
         .collect();
     serde_json::to_value(SceneEntry {
@@ -200,11 +199,12 @@ fn generate_scene_files(
     )
     .map_err(|e| e.to_string())?;
     write_npy_f32(&label, &[GRID as u64, GRID as u64], &labels).map_err(|e| e.to_string())?;
+    let outcomes = outcome_counts(grasps.iter().map(|g| &g.result));
     Ok(SceneRecord {
         index,
-        entry: scene_entry(index, &ep, &grasps),
+        entry: scene_entry(index, &ep, &grasps, &outcomes),
         labelled: grasps.len(),
-        outcomes: outcome_counts(grasps.iter().map(|g| &g.result)),
+        outcomes,
     })
 }
 

@@ -8,7 +8,7 @@
 
 use crate::config::SimConfig;
 use crate::grasp::{GraspCommand, Outcome};
-use crate::world::{settle, SettleFailure, SettledScene};
+use crate::world::{settle, SettledScene};
 use dynamo_capture::scene::generate_scene;
 use dynamo_capture::{noise_seed_of, observe_scene, scene_bin, PreparedFrame};
 use dynamo_crop::normals::normal_at;
@@ -87,9 +87,7 @@ pub fn prepare(
         let scene = generate_scene(s, scene_bin(cfg));
         let settled = match settle(&scene, sim, s) {
             Ok(x) => x,
-            Err(
-                e @ (SettleFailure::NotAtRest | SettleFailure::LeftBin | SettleFailure::Shifted),
-            ) => {
+            Err(e) => {
                 rejected.push(format!("draw {k}: {e}"));
                 continue;
             }

@@ -18,9 +18,9 @@
 //! same point get the same outcome.
 
 use crate::config::SimConfig;
-use crate::episode::{command_of, prepare, reachable, CellGrasp, Episode};
+use crate::episode::{command_of, prepare, reachable, Episode};
 use crate::grasp::{execute, GraspResult, Outcome};
-use crate::label::attempt_seed;
+use crate::label::{attempt_seed, outcome_counts};
 use dynamo_cluster::{candidates_from_picks, Selector};
 use dynamo_crop::CropScratch;
 use dynamo_infer::seal::SealParams;
@@ -198,36 +198,37 @@ fn eval_scene(
     let mut cands = [GraspCandidate::default(); RANKED_CANDIDATES];
     for st in states.iter_mut() {
         let n = ranked_candidates(cfg, &ep, &mut st.scorer, &mut st.maps, selector, &mut cands);
+        // As the reach stage does: skip what the arm cannot reach, remembering why the first
+        // proposal was refused (every attempt fails with it when nothing is reachable).
         let mut reach: Vec<GraspCandidate> = Vec::new();
+        let mut first_refusal = None;
         for c in &cands[..n] {
             if reach.len() >= plan.grasps {
                 break;
             }
-            if reachable(planner, &ep, c).is_ok() {
-                reach.push(*c);
+            match reachable(planner, &ep, c) {
+                Ok(()) => reach.push(*c),
+                Err(o) => {
+                    first_refusal.get_or_insert(o);
+                }
             }
         }
+        let refusal = first_refusal.unwrap_or(Outcome::MissedTarget);
         let mut attempts = Vec::with_capacity(plan.grasps);
         for k in 0..plan.grasps {
-            let seed = attempt_seed(ep.scene_seed, 1_000_000 + k as u64);
             let r = if reach.is_empty() {
-                // Why the first proposal failed, or no proposal at all.
-                match cands[..n].first() {
-                    Some(c) => GraspResult::from_outcome(
-                        reachable(planner, &ep, c)
-                            .err()
-                            .unwrap_or(Outcome::Unreachable),
-                    ),
-                    None => GraspResult::from_outcome(Outcome::MissedTarget),
-                }
+                GraspResult::from_outcome(refusal)
             } else {
-                let c = reach[k % reach.len()];
-                let g = CellGrasp {
-                    cell: 0,
-                    candidate: c,
-                    command: command_of(&ep.camera, &c),
-                };
-                execute(&ep.settled, target, &g.command, sim, seed, false)
+                let c = &reach[k % reach.len()];
+                let seed = attempt_seed(ep.scene_seed, 1_000_000 + k as u64);
+                execute(
+                    &ep.settled,
+                    target,
+                    &command_of(&ep.camera, c),
+                    sim,
+                    seed,
+                    false,
+                )
             };
             attempts.push(r);
         }
@@ -318,16 +319,7 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
             } else {
                 0.0
             };
-            let mut outcomes = [0u64; 8];
-            for s in scenes {
-                for a in &s.methods[m].attempts {
-                    let i = Outcome::ALL
-                        .iter()
-                        .position(|&o| o == a.outcome)
-                        .expect("listed");
-                    outcomes[i] += 1;
-                }
-            }
+            let outcomes = outcome_counts(scenes.iter().flat_map(|s| &s.methods[m].attempts));
             MethodSummary {
                 name: method.name(),
                 success_rate: mean,

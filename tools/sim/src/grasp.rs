@@ -136,7 +136,8 @@ pub struct GraspResult {
 }
 
 impl GraspResult {
-    fn failed(outcome: Outcome) -> Self {
+    /// A failure decided before or without physics (reach refusal, no contact, no candidate).
+    pub fn from_outcome(outcome: Outcome) -> Self {
         Self {
             outcome,
             score: 0.0,
@@ -146,18 +147,6 @@ impl GraspResult {
             steps: 0,
             trace: Vec::new(),
         }
-    }
-}
-
-/// A failed attempt with no physics (the caller's reachability check).
-pub fn not_reached(outcome: Outcome) -> GraspResult {
-    GraspResult::failed(outcome)
-}
-
-impl GraspResult {
-    /// A failure decided before physics (unreachable, no candidate).
-    pub fn from_outcome(outcome: Outcome) -> Self {
-        Self::failed(outcome)
     }
 }
 
@@ -267,17 +256,17 @@ pub fn execute(
     let Some(&(_, target_body, target_collider)) =
         phys.objects.iter().find(|(id, _, _)| *id == target_id)
     else {
-        return GraspResult::failed(Outcome::MissedTarget);
+        return GraspResult::from_outcome(Outcome::MissedTarget);
     };
     let line_origin = cmd.point_m - v * cfg.approach_start_m;
     let travel = cfg.approach_start_m + 0.05;
     match first_touch(&phys, line_origin, v, travel, cfg) {
         Some((c, _)) if c == target_collider => {}
-        Some(_) => return GraspResult::failed(Outcome::Collision),
-        None => return GraspResult::failed(Outcome::MissedTarget),
+        Some(_) => return GraspResult::from_outcome(Outcome::Collision),
+        None => return GraspResult::from_outcome(Outcome::MissedTarget),
     }
     if cast_onto(&phys, target_collider, line_origin, v, travel).is_none() {
-        return GraspResult::failed(Outcome::MissedTarget);
+        return GraspResult::from_outcome(Outcome::MissedTarget);
     }
     let (t1, t2) = tangent_basis(v.to_array());
     let (t1, t2) = (Vec3::from(t1), Vec3::from(t2));

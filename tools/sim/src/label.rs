@@ -9,7 +9,7 @@
 
 use crate::config::SimConfig;
 use crate::episode::{grasp_at_cell, reachable, CellGrasp, Episode};
-use crate::grasp::{execute, not_reached, GraspResult, Outcome};
+use crate::grasp::{execute, GraspResult, Outcome};
 use dynamo_crop::normals::NormalMap;
 use dynamo_infer::seal::{seal_map, SealParams};
 use dynamo_pipeline::frames::{GRID, GRID_CELLS};
@@ -194,7 +194,7 @@ pub fn attempt(
     trace: bool,
 ) -> GraspResult {
     if let Err(outcome) = reachable(planner, ep, &g.candidate) {
-        return not_reached(outcome);
+        return GraspResult::from_outcome(outcome);
     }
     execute(&ep.settled, target, &g.command, sim, seed, trace)
 }
