@@ -76,17 +76,60 @@ pub fn bin_walls(center: [f64; 3], size: [f64; 3], wall: f64) -> [Aabb; 5] {
     ]
 }
 
+/// The walls of [`bin_walls`], in its order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Wall {
+    /// The back wall, opposite the opening.
+    Back,
+    /// The floor.
+    Floor,
+    /// The ceiling (the shelf above).
+    Ceiling,
+    /// The side wall toward -y.
+    SideMinusY,
+    /// The side wall toward +y.
+    SidePlusY,
+}
+
+impl Wall {
+    /// Every wall, in [`bin_walls`] order.
+    pub const ALL: [Wall; 5] = [
+        Wall::Back,
+        Wall::Floor,
+        Wall::Ceiling,
+        Wall::SideMinusY,
+        Wall::SidePlusY,
+    ];
+
+    /// Snake-case name for tables and manifests.
+    pub fn name(self) -> &'static str {
+        match self {
+            Wall::Back => "back",
+            Wall::Floor => "floor",
+            Wall::Ceiling => "ceiling",
+            Wall::SideMinusY => "side_-y",
+            Wall::SidePlusY => "side_+y",
+        }
+    }
+}
+
 /// True if the capsule comes closer than its radius to any wall.
 pub fn capsule_hits(capsule: &Capsule, walls: &[Aabb]) -> bool {
+    first_wall_hit(capsule, walls).is_some()
+}
+
+/// The first wall (index into `walls`) the capsule comes closer than its radius to, sampling
+/// the segment from `a` to `b`.
+pub fn first_wall_hit(capsule: &Capsule, walls: &[Aabb]) -> Option<usize> {
     let len = (capsule.b - capsule.a).norm();
     let steps = ((len / 0.005).ceil() as usize).clamp(1, 256);
     for k in 0..=steps {
         let p = capsule.a + (capsule.b - capsule.a) * (k as f64 / steps as f64);
-        if walls.iter().any(|w| w.distance(&p) < capsule.radius) {
-            return true;
+        if let Some(i) = walls.iter().position(|w| w.distance(&p) < capsule.radius) {
+            return Some(i);
         }
     }
-    false
+    None
 }
 
 #[cfg(test)]

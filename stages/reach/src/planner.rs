@@ -18,7 +18,7 @@
 //! `calculate` (its dynamic-DoF vectors) and `at_time` returns Vecs, measured in
 //! `dynamo bench reach`.
 
-use crate::collision::{bin_walls, capsule_hits, Aabb, Capsule};
+use crate::collision::{bin_walls, first_wall_hit, Aabb, Capsule, Wall};
 use crate::kinematics::{
     closest_within_limits, pose_from_xyz_rotvec, IkFailure, Joints, UrKinematics,
 };
@@ -79,11 +79,47 @@ pub struct ReachPlan {
     pub duration_s: f64,
 }
 
+/// The arm and tool links checked against the bin.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ArmLink {
+    /// Wrist 2 to the flange.
+    Wrist,
+    /// The tool body from the flange to the cup.
+    ToolBody,
+    /// The suction cup.
+    Cup,
+}
+
+impl ArmLink {
+    /// Every link, in check order.
+    pub const ALL: [ArmLink; 3] = [ArmLink::Wrist, ArmLink::ToolBody, ArmLink::Cup];
+
+    /// Snake-case name for tables and manifests.
+    pub fn name(self) -> &'static str {
+        match self {
+            ArmLink::Wrist => "wrist",
+            ArmLink::ToolBody => "tool_body",
+            ArmLink::Cup => "cup",
+        }
+    }
+}
+
+/// Which link touched which wall (the first found), for a `collision` refusal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Contact {
+    /// The link.
+    pub link: ArmLink,
+    /// The wall.
+    pub wall: Wall,
+}
+
 /// Per-status counts of candidates tried.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct ReachCounts {
     /// Count per [`DecisionStatus`] code.
     pub by_status: [u64; 8],
+    /// Collision refusals per link and wall (`[ArmLink as usize][Wall as usize]`).
+    pub contacts: [[u64; 5]; 3],
 }
 
 /// Planner state, preallocated at start-up.
@@ -103,6 +139,7 @@ pub struct ReachPlanner {
     ruckig: ruckig::Ruckig,
     input: ruckig::InputParameter,
     trajectory: ruckig::Trajectory,
+    last_contact: Option<Contact>,
     /// Counts of every candidate outcome so far.
     pub counts: ReachCounts,
 }
@@ -148,6 +185,7 @@ impl ReachPlanner {
             ruckig: ruckig::Ruckig::new_direct_and_offline(6),
             input,
             trajectory: ruckig::Trajectory::new_direct(6),
+            last_contact: None,
             counts: ReachCounts::default(),
         }
     }
@@ -203,6 +241,9 @@ impl ReachPlanner {
                 }
                 Err(status) => {
                     self.counts.by_status[status as usize] += 1;
+                    if let (DecisionStatus::Collision, Some(c)) = (status, self.last_contact) {
+                        self.counts.contacts[c.link as usize][c.wall as usize] += 1;
+                    }
                     first_failure.get_or_insert(status);
                 }
             }
@@ -212,6 +253,11 @@ impl ReachPlanner {
         out.candidate = candidates[0];
     }
 
+    /// Which link hit which wall in the last `collision` refusal of [`Self::try_candidate`].
+    pub fn last_contact(&self) -> Option<Contact> {
+        self.last_contact
+    }
+
     /// All checks for one candidate.
     pub fn try_candidate(
         &mut self,
@@ -219,6 +265,7 @@ impl ReachPlanner {
         camera: &Isometry3<f64>,
         state: &ArmState,
     ) -> Result<ReachPlan, DecisionStatus> {
+        self.last_contact = None;
         if !c.is_valid()
             || !state
                 .q
@@ -263,6 +310,8 @@ impl ReachPlanner {
                 Matrix3::from_columns(&[x, y, v]),
             ));
             let tcp = Isometry3::from_parts(Translation3::from(p.coords), rot);
+            // The reported failure is the last roll's; so is the contact.
+            self.last_contact = None;
             match self.check_pose(&tcp, &v, state) {
                 Ok(plan) => return Ok(plan),
                 Err(s) => failure = s,
@@ -290,7 +339,7 @@ impl ReachPlanner {
         best.map(|(_, q)| q).ok_or(DecisionStatus::JointLimit)
     }
 
-    fn collides(&self, q: &Joints) -> bool {
+    fn collides(&self, q: &Joints) -> Option<Contact> {
         let frames = self.kin.fk_frames(q);
         let pos = |m: &nalgebra::Matrix4<f64>| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
         let flange = pos(&frames[5]);
@@ -315,7 +364,12 @@ impl ReachPlanner {
                 radius: CUP_RADIUS_M,
             },
         ];
-        capsules.iter().any(|c| capsule_hits(c, &self.walls))
+        capsules.iter().zip(ArmLink::ALL).find_map(|(c, link)| {
+            first_wall_hit(c, &self.walls).map(|w| Contact {
+                link,
+                wall: Wall::ALL[w],
+            })
+        })
     }
 
     fn check_pose(
@@ -329,7 +383,8 @@ impl ReachPlanner {
             tcp.rotation,
         );
         let pregrasp = self.solve_near(&pre_tcp, &state.q)?;
-        if self.collides(&pregrasp) {
+        if let Some(c) = self.collides(&pregrasp) {
+            self.last_contact = Some(c);
             return Err(DecisionStatus::Collision);
         }
         let mut prev = pregrasp;
@@ -352,7 +407,8 @@ impl ReachPlanner {
             {
                 return Err(DecisionStatus::Singular);
             }
-            if self.collides(&q) {
+            if let Some(c) = self.collides(&q) {
+                self.last_contact = Some(c);
                 return Err(DecisionStatus::Collision);
             }
             prev = q;

@@ -327,6 +327,12 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
         physics as f64 / secs / jobs as f64
     );
     println!("outcomes: {}", outcome_line(&summary.outcomes));
+    if !summary.refusals.is_empty() {
+        let mut by_count: Vec<(&String, &u64)> = summary.refusals.iter().collect();
+        by_count.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+        let line: Vec<String> = by_count.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        println!("reach refusals (status, link/wall): {}", line.join(", "));
+    }
     println!("wrote {}", a.out.join(shard.manifest_name()).display());
     if shard.count == 1 {
         let (n, g) = dataset::merge(&a.out).map_err(anyhow::Error::msg)?;

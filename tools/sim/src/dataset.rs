@@ -18,7 +18,7 @@
 use crate::config::SimConfig;
 use crate::episode::{prepare, Episode};
 use crate::grasp::Outcome;
-use crate::label::{outcome_counts, LabelledGrasp, Labeller};
+use crate::label::{outcome_counts, refusal_counts, LabelledGrasp, Labeller};
 use dynamo_capture::recording::write_npy_f32;
 use dynamo_capture::scene::Shape;
 use dynamo_crop::CropScratch;
@@ -27,6 +27,7 @@ use dynamo_reach::planner::ReachPlanner;
 use dynamo_rt_config::Config;
 use serde::Serialize;
 use serde_json::Value;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -125,6 +126,8 @@ pub struct SceneRecord {
     pub labelled: usize,
     /// Outcome counts, [`Outcome::ALL`] order.
     pub outcomes: [u64; 8],
+    /// Reach refusals by reason.
+    pub refusals: BTreeMap<String, u64>,
 }
 
 fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp], counts: &[u64; 8]) -> Value {
@@ -205,6 +208,7 @@ fn generate_scene_files(
         entry: scene_entry(index, &ep, &grasps, &outcomes),
         labelled: grasps.len(),
         outcomes,
+        refusals: refusal_counts(grasps.iter().map(|g| &g.result)),
     })
 }
 
@@ -212,7 +216,7 @@ fn generate_scene_files(
 pub type Progress<'a> = &'a (dyn Fn(usize, usize) + Sync);
 
 /// Totals of a generation run.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct GenSummary {
     /// Scenes written.
     pub scenes: usize,
@@ -220,6 +224,8 @@ pub struct GenSummary {
     pub grasps: usize,
     /// Outcome counts, [`Outcome::ALL`] order.
     pub outcomes: [u64; 8],
+    /// Reach refusals by reason (`collision tool_body/floor`, `joint_limit`, ...).
+    pub refusals: BTreeMap<String, u64>,
 }
 
 /// Generate this process's shard with `plan.jobs` threads and write its manifest.
@@ -289,6 +295,9 @@ pub fn generate(
         summary.grasps += r.labelled;
         for (a, b) in summary.outcomes.iter_mut().zip(r.outcomes) {
             *a += b;
+        }
+        for (k, n) in &r.refusals {
+            *summary.refusals.entry(k.clone()).or_insert(0) += n;
         }
     }
     let manifest = serde_json::json!({

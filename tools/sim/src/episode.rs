@@ -7,7 +7,7 @@
 //! `ReachPlanner::try_candidate` from the observation pose. One implementation of each.
 
 use crate::config::SimConfig;
-use crate::grasp::{GraspCommand, Outcome};
+use crate::grasp::{GraspCommand, Outcome, ReachRefusal};
 use crate::world::{settle, SettledScene};
 use dynamo_capture::scene::generate_scene;
 use dynamo_capture::{noise_seed_of, observe_scene, scene_bin, PreparedFrame};
@@ -186,15 +186,27 @@ pub fn grasp_at_cell(
 }
 
 /// `Ok` when the reach stage would accept the candidate from the observation pose, else the
-/// simulator outcome of its refusal.
+/// simulator outcome of its refusal and the reach stage's reason.
 pub fn reachable(
     planner: &mut ReachPlanner,
     ep: &Episode,
     c: &GraspCandidate,
-) -> Result<(), Outcome> {
+) -> Result<(), (Outcome, ReachRefusal)> {
     match planner.try_candidate(c, &ep.camera, &ArmState::at_rest(ep.frame.joints_rad)) {
         Ok(_) => Ok(()),
-        Err(DecisionStatus::Collision) => Err(Outcome::ArmCollision),
-        Err(_) => Err(Outcome::Unreachable),
+        Err(status) => {
+            let contact = planner.last_contact();
+            let refusal = ReachRefusal {
+                status: status.name(),
+                link: contact.map(|c| c.link.name()),
+                wall: contact.map(|c| c.wall.name()),
+            };
+            let outcome = if status == DecisionStatus::Collision {
+                Outcome::ArmCollision
+            } else {
+                Outcome::Unreachable
+            };
+            Err((outcome, refusal))
+        }
     }
 }

@@ -208,16 +208,18 @@ fn eval_scene(
             }
             match reachable(planner, &ep, c) {
                 Ok(()) => reach.push(*c),
-                Err(o) => {
-                    first_refusal.get_or_insert(o);
+                Err(r) => {
+                    first_refusal.get_or_insert(r);
                 }
             }
         }
-        let refusal = first_refusal.unwrap_or(Outcome::MissedTarget);
         let mut attempts = Vec::with_capacity(plan.grasps);
         for k in 0..plan.grasps {
             let r = if reach.is_empty() {
-                GraspResult::from_outcome(refusal)
+                match first_refusal {
+                    Some((outcome, refusal)) => GraspResult::from_refusal(outcome, refusal),
+                    None => GraspResult::from_outcome(Outcome::MissedTarget),
+                }
             } else {
                 let c = &reach[k % reach.len()];
                 let seed = attempt_seed(ep.scene_seed, 1_000_000 + k as u64);

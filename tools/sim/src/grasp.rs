@@ -130,9 +130,36 @@ pub struct GraspResult {
     pub force_n: f32,
     /// Physics steps from first contact.
     pub steps: u32,
+    /// Why the reach stage refused the grasp (`unreachable` / `arm_collision` outcomes).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reach_refusal: Option<ReachRefusal>,
     /// Steps, when tracing.
     #[serde(skip)]
     pub trace: Vec<TraceSample>,
+}
+
+/// The reach stage's reason for refusing a grasp: its decision status and, for a collision,
+/// which arm or tool link hit which bin wall first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub struct ReachRefusal {
+    /// The reach stage's status name (`unreachable`, `joint_limit`, `singular`, `collision`, ...).
+    pub status: &'static str,
+    /// For `collision`: the link.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub link: Option<&'static str>,
+    /// For `collision`: the wall.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wall: Option<&'static str>,
+}
+
+impl ReachRefusal {
+    /// One line for tables: `collision tool_body/floor` or the status alone.
+    pub fn label(&self) -> String {
+        match (self.link, self.wall) {
+            (Some(l), Some(w)) => format!("{} {l}/{w}", self.status),
+            _ => self.status.to_string(),
+        }
+    }
 }
 
 impl GraspResult {
@@ -145,7 +172,16 @@ impl GraspResult {
             s_deform: 0.0,
             force_n: 0.0,
             steps: 0,
+            reach_refusal: None,
             trace: Vec::new(),
+        }
+    }
+
+    /// A refusal by the reach stage.
+    pub fn from_refusal(outcome: Outcome, refusal: ReachRefusal) -> Self {
+        Self {
+            reach_refusal: Some(refusal),
+            ..Self::from_outcome(outcome)
         }
     }
 }
@@ -306,6 +342,7 @@ pub fn execute(
             s_deform: s,
             force_n: f,
             steps: steps as u32,
+            reach_refusal: None,
             trace: samples,
         }
     };

@@ -193,10 +193,21 @@ pub fn attempt(
     seed: u64,
     trace: bool,
 ) -> GraspResult {
-    if let Err(outcome) = reachable(planner, ep, &g.candidate) {
-        return GraspResult::from_outcome(outcome);
+    if let Err((outcome, refusal)) = reachable(planner, ep, &g.candidate) {
+        return GraspResult::from_refusal(outcome, refusal);
     }
     execute(&ep.settled, target, &g.command, sim, seed, trace)
+}
+
+/// Reach refusals of a set of grasps by reason (`collision tool_body/floor`, `joint_limit`, ...).
+pub fn refusal_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> BTreeMap<String, u64> {
+    let mut n = BTreeMap::new();
+    for r in results {
+        if let Some(refusal) = &r.reach_refusal {
+            *n.entry(refusal.label()).or_insert(0) += 1;
+        }
+    }
+    n
 }
 
 /// Outcome counts of a set of grasps, in [`Outcome::ALL`] order.
