@@ -136,7 +136,7 @@ fn same_seed_and_shard_give_byte_identical_datasets_and_shards_merge_to_the_whol
 fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
     let root = tmpdir("badargs");
     let sim = root.join("sim.toml");
-    std::fs::write(&sim, "[sim]\npush_force_n = 0.0\n").unwrap();
+    std::fs::write(&sim, "[sim]\npush_gain_n_s_per_m = 0.0\n").unwrap();
     let out = dynamo()
         .args(["sim", "gen", "--scenes", "2", "--out"])
         .arg(root.join("ds"))
@@ -146,7 +146,7 @@ fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("sim.push_force_n = 0"), "{err}");
+    assert!(err.contains("sim.push_gain_n_s_per_m = 0"), "{err}");
     assert!(!root.join("ds").exists(), "nothing may be written");
     let out = dynamo()
         .args(["sim", "gen", "--scenes", "2", "--shard", "2/2", "--out"])

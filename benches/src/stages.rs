@@ -149,7 +149,7 @@ fn brute_force_dbscan(points: &[(i32, i32)], eps: f32, min_samples: usize) -> us
 pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
     let frames = synthetic_frames(cfg, 8);
     let mut scratch = CropScratch::new();
-    let seal = SealParams::from_config(&cfg.infer);
+    let seal = SealParams::from_config(cfg);
     let radius = cfg.infer.normal_radius_m as f32;
     let mut normals = NormalMap::new();
     let mut tensors = Vec::new();
@@ -294,7 +294,7 @@ pub fn reach_bench(cfg: &Config, iterations: usize) -> StageBench {
     // Candidates from the real pipeline code on synthetic scenes.
     let frames = synthetic_frames(cfg, 4);
     let mut scratch = CropScratch::new();
-    let seal = SealParams::from_config(&cfg.infer);
+    let seal = SealParams::from_config(cfg);
     let mut normals = NormalMap::new();
     let mut selector = Selector::new(&cfg.cluster);
     let mut sets = Vec::new();

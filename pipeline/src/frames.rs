@@ -559,11 +559,15 @@ pub struct GraspDecision {
     pub tcp_position_m: [f64; 3],
     /// TCP orientation at the grasp, base frame, unit quaternion (w, x, y, z); z axis = approach.
     pub tcp_orientation_wxyz: [f64; 4],
-    /// Joint positions at the pre-grasp, radians.
+    /// Joint positions at the entry, radians: the joint-space trajectory's target, outside the
+    /// bin on its axis; from there a straight Cartesian move reaches the pre-grasp.
+    pub entry_joints_rad: [f64; JOINTS],
+    /// Joint positions at the pre-grasp, radians: the straight push along the approach starts
+    /// here.
     pub pregrasp_joints_rad: [f64; JOINTS],
     /// Joint positions at the grasp, radians.
     pub grasp_joints_rad: [f64; JOINTS],
-    /// Duration of the jerk-limited motion from the current state to the pre-grasp, seconds.
+    /// Duration of the jerk-limited motion from the current state to the entry, seconds.
     pub trajectory_duration_s: f64,
 }
 
@@ -577,6 +581,7 @@ impl Default for GraspDecision {
             candidate: GraspCandidate::default(),
             tcp_position_m: [0.0; 3],
             tcp_orientation_wxyz: [1.0, 0.0, 0.0, 0.0],
+            entry_joints_rad: [0.0; JOINTS],
             pregrasp_joints_rad: [0.0; JOINTS],
             grasp_joints_rad: [0.0; JOINTS],
             trajectory_duration_s: 0.0,
@@ -662,7 +667,10 @@ mod tests {
         assert_eq!(offset_of!(CameraFrame, mask), 104 + 2 * MAX_PIXELS);
         assert_eq!(size_of::<CameraFrame>(), 104 + 3 * MAX_PIXELS);
         assert_eq!(size_of::<GraspCandidate>(), 56);
-        assert_eq!(size_of::<GraspDecision>(), 16 + 56 + 24 + 32 + 48 + 48 + 8);
+        assert_eq!(
+            size_of::<GraspDecision>(),
+            16 + 56 + 24 + 32 + 48 + 48 + 48 + 8
+        );
         assert_eq!(size_of::<RobotState>(), 16 + 3 * 48);
     }
 

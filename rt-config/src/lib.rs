@@ -7,8 +7,10 @@
 //! Validation ([`Config::validate`]) runs before any stage starts and reports the first bad
 //! key with its value, e.g. `stages.crop.budget_us = 0: a budget must be > 0`.
 
+mod cell;
 mod robot;
 
+pub use cell::*;
 pub use robot::{DhParams, RobotConfig, UrModel, JOINT_COUNT};
 
 use serde::{Deserialize, Serialize};
@@ -62,6 +64,10 @@ fn invalid(key: impl Into<String>, value: impl ToString, why: impl Into<String>)
 pub struct Config {
     /// Global settings: service prefix, rates, end-to-end budget, real-time privileges.
     pub pipeline: PipelineConfig,
+    /// The robot cell: the bin's place and size, the built-in preset.
+    pub cell: CellConfig,
+    /// The suction tool's geometry.
+    pub tool: ToolConfig,
     /// Per-stage thread placement, priority, budget and wake-up mode.
     pub stages: StagesConfig,
     /// Where frames come from.
@@ -242,6 +248,16 @@ pub enum CameraSource {
     External,
 }
 
+/// Where the camera is mounted.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraMount {
+    /// Fixed to the robot's base (or the cell): `camera.base_camera_*` is its pose.
+    Base,
+    /// On the wrist: its pose is FK(q at exposure) * `camera.flange_camera_*` (hand-eye).
+    Wrist,
+}
+
 /// Camera and scene settings.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -256,23 +272,33 @@ pub struct CameraConfig {
     pub seed: u64,
     /// Number of distinct synthetic scenes rendered ahead at start-up (played in a loop).
     pub scene_count: usize,
-    /// Image width in pixels (L515: 1024).
+    /// Image width in pixels.
     pub width: usize,
-    /// Image height in pixels (L515: 768).
+    /// Image height in pixels.
     pub height: usize,
-    /// Horizontal field of view in degrees (L515: about 70).
+    /// Horizontal field of view in degrees; gives fx = fy and a centred principal point when
+    /// `intrinsics_px` is not set.
     pub hfov_deg: f64,
+    /// Intrinsics fx, fy, cx, cy in pixels (synthetic frames); overrides `hfov_deg`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub intrinsics_px: Option<[f64; 4]>,
     /// Depth unit in metres (L515: 0.25 mm).
     pub depth_unit_m: f64,
-    /// Gaussian depth noise sigma in metres.
+    /// Gaussian depth noise sigma in metres (the thesis: 0.9 mm).
     pub noise_sigma_m: f64,
     /// Fraction of pixels that read invalid (0) at random.
     pub dropout: f64,
-    /// Hand-eye transform flange -> camera optical frame: translation in metres.
+    /// Where the camera is mounted.
+    pub mount: CameraMount,
+    /// `mount = "base"`: camera optical frame in the base frame, translation in metres.
+    pub base_camera_xyz_m: [f64; 3],
+    /// `mount = "base"`: camera optical frame in the base frame, rotation vector in radians.
+    pub base_camera_rotvec_rad: [f64; 3],
+    /// `mount = "wrist"`: hand-eye transform flange -> camera optical frame, metres.
     pub flange_camera_xyz_m: [f64; 3],
-    /// Hand-eye transform flange -> camera optical frame: rotation vector in radians.
+    /// `mount = "wrist"`: hand-eye rotation vector, radians.
     pub flange_camera_rotvec_rad: [f64; 3],
-    /// Joint state (radians) of the fixed observation pose the synthetic scenes are seen from.
+    /// Joint state (radians) of the arm while the synthetic scenes are captured.
     pub observation_pose_rad: [f64; 6],
 }
 
@@ -284,17 +310,31 @@ impl Default for CameraConfig {
             replay_loop: true,
             seed: 1,
             scene_count: 8,
-            width: 1024,
-            height: 768,
+            width: 640,
+            height: 480,
             hfov_deg: 70.0,
+            intrinsics_px: Some(cell::DYNAMO_GRASP_INTRINSICS_PX),
             depth_unit_m: 0.00025,
             noise_sigma_m: 0.0009,
             dropout: 0.002,
-            // Camera 60 mm ahead of and 40 mm beside the flange, looking along the flange z axis.
+            mount: CameraMount::Base,
+            base_camera_xyz_m: cell::DYNAMO_GRASP_CAMERA_XYZ_M,
+            base_camera_rotvec_rad: cell::DYNAMO_GRASP_CAMERA_ROTVEC_RAD,
+            // A wrist camera 60 mm ahead of and 40 mm beside the flange, looking along its z.
             flange_camera_xyz_m: [0.0, -0.04, 0.06],
             flange_camera_rotvec_rad: [0.0, 0.0, 0.0],
-            observation_pose_rad: robot::DEFAULT_OBSERVATION_POSE_RAD,
+            observation_pose_rad: cell::DYNAMO_GRASP_HOME_POSE_RAD,
         }
+    }
+}
+
+impl CameraConfig {
+    /// The synthetic camera's fx, fy, cx, cy in pixels.
+    pub fn intrinsics(&self) -> [f64; 4] {
+        self.intrinsics_px.unwrap_or_else(|| {
+            let fx = (self.width as f64 / 2.0) / (self.hfov_deg.to_radians() / 2.0).tan();
+            [fx, fx, self.width as f64 / 2.0, self.height as f64 / 2.0]
+        })
     }
 }
 
@@ -360,12 +400,14 @@ pub struct InferConfig {
     /// Threads for tract's matrix multiplications (1 = single-threaded, the default: on the
     /// shipped model a second thread does not pay; see `dynamo bench infer`).
     pub threads: usize,
-    /// Suction cup radius in metres (EPick with a 40 mm cup: 20 mm).
-    pub cup_radius_m: f64,
-    /// Suction cup height in metres, normalising the rim's depth spread in S_deform.
-    pub cup_height_m: f64,
+    /// Radius of the local plane fit that gives each rim point's height in S_deform, metres
+    /// (averages the depth noise instead of reading one pixel).
+    pub rim_fit_radius_m: f64,
     /// Neighbourhood radius of the surface-normal plane fit, metres.
     pub normal_radius_m: f64,
+    /// The seal scorer's gravity-wrench term (DexNet 3.0's second criterion): the assumed
+    /// mass of the target, kilograms; 0 = seal quality alone.
+    pub wrench_mass_kg: f64,
     /// Largest angle between the approach and the camera's optical axis, degrees (DexNet: 30).
     pub max_approach_angle_deg: f64,
 }
@@ -376,9 +418,9 @@ impl Default for InferConfig {
             scorer: Scorer::Model,
             model_path: String::new(),
             threads: 1,
-            cup_radius_m: 0.020,
-            cup_height_m: 0.023,
+            rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,
+            wrench_mass_kg: 0.3,
             max_approach_angle_deg: 30.0,
         }
     }
@@ -419,32 +461,33 @@ impl Default for ClusterConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReachConfig {
-    /// Pre-grasp stand-off along the approach, metres.
+    /// Pre-grasp stand-off along the approach, metres: the straight push starts here (the
+    /// original's second pre-grasp, 7 cm before the surface).
     pub pregrasp_distance_m: f64,
-    /// Flange -> TCP (cup tip) translation, metres (EPick body + cup).
-    pub flange_tcp_xyz_m: [f64; 3],
-    /// Bin interior: centre in the robot base frame, metres.
-    pub bin_center_m: [f64; 3],
-    /// Bin interior: full size along base x, y, z, metres. The face toward -x is open.
-    pub bin_size_m: [f64; 3],
-    /// Bin wall thickness, metres.
-    pub bin_wall_m: f64,
-    /// Radius of the tool capsule (EPick body) for collision checks, metres.
-    pub tool_radius_m: f64,
-    /// Number of points checked along the straight approach.
+    /// Entry: the point on the bin axis through the pre-grasp where the cup is this far in
+    /// front of the bin's opening, tool along the bin axis (the original's first pre-grasp,
+    /// outside the pod on the camera axis). The arm moves there in joint space, then in a
+    /// straight Cartesian line to the pre-grasp, turning onto the approach. No entry move when
+    /// the pre-grasp is already that far out.
+    pub entry_margin_m: f64,
+    /// Points checked along the entry line and along the approach, each.
     pub approach_samples: usize,
+    /// Smallest clearance between the arm or the tool's body and rod and the pod, metres.
+    pub clearance_m: f64,
+    /// Smallest clearance between the suction cup and the pod, metres: the soft cup may come
+    /// closer to a wall than the rigid parts (a cup centred on a 52 mm box lying on the floor
+    /// keeps 6 mm).
+    pub cup_clearance_m: f64,
 }
 
 impl Default for ReachConfig {
     fn default() -> Self {
         Self {
-            pregrasp_distance_m: 0.10,
-            flange_tcp_xyz_m: [0.0, 0.0, 0.175],
-            bin_center_m: robot::DEFAULT_BIN_CENTER_M,
-            bin_size_m: [0.30, 0.40, 0.25],
-            bin_wall_m: 0.01,
-            tool_radius_m: 0.04,
-            approach_samples: 8,
+            pregrasp_distance_m: 0.07,
+            entry_margin_m: 0.05,
+            approach_samples: 16,
+            clearance_m: 0.005,
+            cup_clearance_m: 0.001,
         }
     }
 }
@@ -632,6 +675,27 @@ impl Config {
                 "must be in 1..=256",
             ));
         }
+        if let Some([fx, fy, cx, cy]) = c.intrinsics_px {
+            if !(fx.is_finite() && fy.is_finite() && fx > 1.0 && fy > 1.0) {
+                return Err(invalid(
+                    "camera.intrinsics_px",
+                    format!("{:?}", [fx, fy, cx, cy]),
+                    "fx and fy must be finite and > 1 pixel",
+                ));
+            }
+            if !(cx >= 0.0 && cy >= 0.0 && cx <= c.width as f64 && cy <= c.height as f64) {
+                return Err(invalid(
+                    "camera.intrinsics_px",
+                    format!("{:?}", [fx, fy, cx, cy]),
+                    format!(
+                        "the principal point must lie in the {}x{} image",
+                        c.width, c.height
+                    ),
+                ));
+            }
+        }
+        finite3("camera.base_camera_xyz_m", &c.base_camera_xyz_m)?;
+        finite3("camera.base_camera_rotvec_rad", &c.base_camera_rotvec_rad)?;
         finite3("camera.flange_camera_xyz_m", &c.flange_camera_xyz_m)?;
         finite3(
             "camera.flange_camera_rotvec_rad",
@@ -663,18 +727,11 @@ impl Config {
             ));
         }
         let i = &self.infer;
-        if !(i.cup_radius_m > 0.001 && i.cup_radius_m < 0.2) {
+        if !(i.rim_fit_radius_m > 0.0 && i.rim_fit_radius_m < 0.05) {
             return Err(invalid(
-                "infer.cup_radius_m",
-                i.cup_radius_m,
-                "must be in (0.001, 0.2) metres",
-            ));
-        }
-        if !(i.cup_height_m > 0.0 && i.cup_height_m < 0.5) {
-            return Err(invalid(
-                "infer.cup_height_m",
-                i.cup_height_m,
-                "must be in (0, 0.5) metres",
+                "infer.rim_fit_radius_m",
+                i.rim_fit_radius_m,
+                "must be in (0, 0.05) metres",
             ));
         }
         if !(i.normal_radius_m > 0.001 && i.normal_radius_m < 0.2) {
@@ -689,6 +746,13 @@ impl Config {
                 "infer.max_approach_angle_deg",
                 i.max_approach_angle_deg,
                 "must be in (0, 90]",
+            ));
+        }
+        if !(i.wrench_mass_kg >= 0.0 && i.wrench_mass_kg <= 50.0) {
+            return Err(invalid(
+                "infer.wrench_mass_kg",
+                i.wrench_mass_kg,
+                "must be in [0, 50] kilograms (0 = no wrench term)",
             ));
         }
         if i.threads == 0 || i.threads > 64 {
@@ -741,16 +805,26 @@ impl Config {
                 "must be in [0, 0.5] metres",
             ));
         }
-        finite3("reach.flange_tcp_xyz_m", &r.flange_tcp_xyz_m)?;
-        finite3("reach.bin_center_m", &r.bin_center_m)?;
-        for (axis, v) in ["x", "y", "z"].iter().zip(r.bin_size_m) {
-            if !(v > 0.0 && v < 3.0) {
-                return Err(invalid(
-                    format!("reach.bin_size_m ({axis})"),
-                    v,
-                    "must be in (0, 3) metres",
-                ));
-            }
+        if !(r.entry_margin_m >= 0.0 && r.entry_margin_m <= 1.0) {
+            return Err(invalid(
+                "reach.entry_margin_m",
+                r.entry_margin_m,
+                "must be in [0, 1] metres",
+            ));
+        }
+        if !(r.clearance_m >= 0.0 && r.clearance_m <= 0.1) {
+            return Err(invalid(
+                "reach.clearance_m",
+                r.clearance_m,
+                "must be in [0, 0.1] metres",
+            ));
+        }
+        if !(r.cup_clearance_m >= 0.0 && r.cup_clearance_m <= 0.1) {
+            return Err(invalid(
+                "reach.cup_clearance_m",
+                r.cup_clearance_m,
+                "must be in [0, 0.1] metres",
+            ));
         }
         if r.approach_samples < 2 || r.approach_samples > 64 {
             return Err(invalid(
@@ -759,6 +833,8 @@ impl Config {
                 "must be in 2..=64",
             ));
         }
+        self.cell.validate()?;
+        self.tool.validate()?;
         self.robot.validate()?;
         Ok(())
     }

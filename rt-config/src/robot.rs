@@ -14,21 +14,6 @@ use serde::{Deserialize, Serialize};
 /// Joints of a UR arm.
 pub const JOINT_COUNT: usize = 6;
 
-/// The default observation pose the synthetic scenes are seen from (radians): flange at
-/// (0.25, -0.18, 0.30) m with its z axis along base +x, so the wrist camera looks horizontally
-/// into the bin's open face (image right = base -y, image down = base -z).
-pub const DEFAULT_OBSERVATION_POSE_RAD: [f64; 6] = [
-    -0.0426,
-    -2.9483,
-    2.5269,
-    0.4215,
-    -1.6134,
-    std::f64::consts::PI,
-];
-
-/// Default bin interior centre in the base frame, metres (open face toward -x, the robot).
-pub const DEFAULT_BIN_CENTER_M: [f64; 3] = [0.75, -0.18, 0.30];
-
 /// Supported Universal Robots models.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
@@ -79,6 +64,19 @@ impl UrModel {
             d5,
             d6,
         }
+    }
+
+    /// Collision envelope radii of the links, metres: upper arm, forearm, wrist 1, 2, 3
+    /// housings. From the UR16e's outer dimensions (shoulder and elbow joints ~150 mm, forearm
+    /// tube ~120 mm, wrist joints ~90 mm across), scaled by reach for the other models.
+    pub fn link_radii_m(self) -> [f64; 5] {
+        let s = match self {
+            Self::Ur3e => 0.6,
+            Self::Ur5e => 0.8,
+            Self::Ur10e | Self::Ur16e => 1.0,
+            Self::Ur20 | Self::Ur30 => 1.3,
+        };
+        [0.075 * s, 0.06 * s, 0.046 * s, 0.046 * s, 0.046 * s]
     }
 
     /// Maximum joint speeds in deg/s from the data sheets (base, shoulder, elbow, wrists).
@@ -146,7 +144,7 @@ impl Default for RobotConfig {
             max_speed_deg_s: None,
             max_acceleration_rad_s2: [4.0; 6],
             max_jerk_rad_s3: [20.0; 6],
-            home_pose_rad: DEFAULT_OBSERVATION_POSE_RAD,
+            home_pose_rad: crate::cell::DYNAMO_GRASP_HOME_POSE_RAD,
             state_from_service: false,
         }
     }

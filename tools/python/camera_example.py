@@ -85,6 +85,7 @@ class GraspDecision(ctypes.Structure):
         ("candidate", GraspCandidate),
         ("tcp_position_m", ctypes.c_double * 3),
         ("tcp_orientation_wxyz", ctypes.c_double * 4),
+        ("entry_joints_rad", ctypes.c_double * 6),
         ("pregrasp_joints_rad", ctypes.c_double * 6),
         ("grasp_joints_rad", ctypes.c_double * 6),
         ("trajectory_duration_s", ctypes.c_double),
@@ -96,8 +97,9 @@ class GraspDecision(ctypes.Structure):
 
 
 STATUS = ["grasp", "rejected", "no_candidate", "unreachable", "joint_limit", "singular", "collision", "trajectory_error"]
-# Observation pose of the built-in defaults (the camera pose follows from it).
-OBSERVATION_POSE = [-0.0426, -2.9483, 2.5269, 0.4215, -1.6134, 3.141592653589793]
+# Home pose of the built-in cell (the original DYNAMO-GRASP pick pose; its camera is fixed to
+# the robot base, so the pose is only the trajectory's start).
+OBSERVATION_POSE = [0.4511, -1.9977, 1.3855, 0.5800, 2.0622, 2.3844]
 
 
 def pubsub(node, name, payload, buffer, borrowed, subscribers):
@@ -122,19 +124,21 @@ def fill_frame(f, seq):
     f.capture_time_ns = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
     f.joint_positions_rad[:] = OBSERVATION_POSE
     f.width, f.height, f.target_id, f.reserved = w, h, 3, 0
-    f.fx = f.fy = 500.0
-    f.cx, f.cy = 320.0, 240.0
+    # The built-in cell's camera: fx = fy = 914.0148, principal point (230, 213); the bin's
+    # back at 1.22 m, a box face 1.12 m away in the middle of the bin's opening.
+    f.fx = f.fy = 914.0148
+    f.cx, f.cy = 230.0, 213.0
     f.depth_unit_m = 0.00025
     f.reserved2 = 0
-    wall, box = int(0.9 / 0.00025), int(0.5 / 0.00025)
+    wall, box = int(1.22 / 0.00025), int(1.12 / 0.00025)
     depth_row_wall = (ctypes.c_uint16 * w)(*([wall] * w))
-    depth_row_box = (ctypes.c_uint16 * w)(*([wall] * 220 + [box] * 200 + [wall] * 220))
+    depth_row_box = (ctypes.c_uint16 * w)(*([wall] * 270 + [box] * 120 + [wall] * 250))
     mask_row_bg = bytes(w)
-    mask_row_box = bytes(220) + bytes([3]) * 200 + bytes(220)
+    mask_row_box = bytes(270) + bytes([3]) * 120 + bytes(250)
     base_d = ctypes.addressof(f.depth)
     base_m = ctypes.addressof(f.mask)
     for v in range(h):
-        on_box = 140 <= v < 340
+        on_box = 210 <= v < 300
         ctypes.memmove(base_d + v * w * 2, depth_row_box if on_box else depth_row_wall, w * 2)
         ctypes.memmove(base_m + v * w, mask_row_box if on_box else mask_row_bg, w)
 

@@ -7,7 +7,9 @@
 //! - External: a driver process publishes into the camera service itself (docs/contract.md);
 //!   then no capture thread runs here and the crop stage validates what arrives.
 //!
-//! The camera pose of every frame is FK(q at exposure) * T_flange_camera (hand-eye).
+//! The camera pose of a frame is fixed (`camera.mount = "base"`, the original's back camera)
+//! or FK(q at exposure) * T_flange_camera (`"wrist"`, hand-eye). Scenes live in the bin frame
+//! ([`BinPlacement`]); the camera is moved into it to render.
 
 pub mod recording;
 pub mod scene;
@@ -15,34 +17,102 @@ pub mod scene;
 use dynamo_pipeline::frames::{CameraFrame, MAX_PIXELS};
 use dynamo_pipeline::runtime::Source;
 use dynamo_pipeline::PipelineError;
-use dynamo_reach::kinematics::{pose_from_xyz_rotvec, UrKinematics};
+use dynamo_reach::kinematics::UrKinematics;
 use dynamo_rt_config::Config;
 use glam::{Mat3, Vec3};
 use recording::{MetaOverrides, RecordedFrame, Recording};
 use scene::{Bin, CameraModel, Noise, Scene};
 
-/// Camera model for a joint state: intrinsics from `camera.*`, pose = FK(q) * hand-eye.
-pub fn camera_model(cfg: &Config, joints_rad: &[f64; 6]) -> CameraModel {
-    let c = &cfg.camera;
-    let mut cam = CameraModel::with_hfov(c.width, c.height, c.hfov_deg);
-    let kin = UrKinematics::new(cfg.robot.dh_params());
-    let base_cam = kin.fk(joints_rad)
-        * pose_from_xyz_rotvec(c.flange_camera_xyz_m, c.flange_camera_rotvec_rad);
-    let r = base_cam.rotation.to_rotation_matrix();
+fn mat3_of(r: &nalgebra::Rotation3<f64>) -> Mat3 {
     let m = r.matrix();
-    cam.rotation = Mat3::from_cols(
+    Mat3::from_cols(
         Vec3::new(m[(0, 0)] as f32, m[(1, 0)] as f32, m[(2, 0)] as f32),
         Vec3::new(m[(0, 1)] as f32, m[(1, 1)] as f32, m[(2, 1)] as f32),
         Vec3::new(m[(0, 2)] as f32, m[(1, 2)] as f32, m[(2, 2)] as f32),
-    );
-    let t = base_cam.translation.vector;
-    cam.position = Vec3::new(t.x as f32, t.y as f32, t.z as f32);
-    cam
+    )
 }
 
-/// The bin the synthetic scenes use (the same box the reach stage checks collisions with).
+/// The camera optical frame in the robot base frame for a joint state.
+pub fn camera_pose_base(cfg: &Config, joints_rad: &[f64; 6]) -> nalgebra::Isometry3<f64> {
+    dynamo_reach::cell::camera_pose(
+        &cfg.camera,
+        &UrKinematics::new(cfg.robot.dh_params()),
+        joints_rad,
+    )
+}
+
+/// Camera model for a joint state in the robot base frame: intrinsics from `camera.*`, pose
+/// from the mount.
+pub fn camera_model(cfg: &Config, joints_rad: &[f64; 6]) -> CameraModel {
+    let c = &cfg.camera;
+    let [fx, fy, cx, cy] = c.intrinsics();
+    let base_cam = camera_pose_base(cfg, joints_rad);
+    let t = base_cam.translation.vector;
+    CameraModel {
+        width: c.width,
+        height: c.height,
+        fx: fx as f32,
+        fy: fy as f32,
+        cx: cx as f32,
+        cy: cy as f32,
+        rotation: mat3_of(&base_cam.rotation.to_rotation_matrix()),
+        position: Vec3::new(t.x as f32, t.y as f32, t.z as f32),
+    }
+}
+
+/// Where the bin frame sits in the robot base frame (`cell.bin_origin_m`, `bin_rotvec_rad`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BinPlacement {
+    /// Bin frame -> base frame rotation.
+    pub rotation: Mat3,
+    /// Bin frame origin in the base frame, metres.
+    pub origin: Vec3,
+}
+
+impl BinPlacement {
+    /// From the cell configuration.
+    pub fn of(cfg: &Config) -> Self {
+        let pose = dynamo_reach::cell::bin_pose(cfg);
+        let t = pose.translation.vector;
+        Self {
+            rotation: mat3_of(&pose.rotation.to_rotation_matrix()),
+            origin: Vec3::new(t.x as f32, t.y as f32, t.z as f32),
+        }
+    }
+
+    /// A bin-frame point in the base frame.
+    pub fn point_to_base(&self, p: Vec3) -> Vec3 {
+        self.rotation * p + self.origin
+    }
+
+    /// A base-frame point in the bin frame.
+    pub fn point_to_bin(&self, p: Vec3) -> Vec3 {
+        self.rotation.transpose() * (p - self.origin)
+    }
+
+    /// A bin-frame direction in the base frame.
+    pub fn dir_to_base(&self, v: Vec3) -> Vec3 {
+        self.rotation * v
+    }
+
+    /// A base-frame direction in the bin frame.
+    pub fn dir_to_bin(&self, v: Vec3) -> Vec3 {
+        self.rotation.transpose() * v
+    }
+
+    /// A base-frame camera model moved into the bin frame.
+    pub fn camera_to_bin(&self, cam: &CameraModel) -> CameraModel {
+        CameraModel {
+            rotation: self.rotation.transpose() * cam.rotation,
+            position: self.point_to_bin(cam.position),
+            ..*cam
+        }
+    }
+}
+
+/// The bin interior the scenes use, in the bin frame.
 pub fn scene_bin(cfg: &Config) -> Bin {
-    Bin::from_center_size(cfg.reach.bin_center_m, cfg.reach.bin_size_m)
+    Bin::from_size(cfg.cell.bin_size_m)
 }
 
 /// A frame ready to copy into shared memory.
@@ -120,7 +190,8 @@ pub struct SyntheticFrame {
 pub fn observe_scene(cfg: &Config, scene: &Scene, noise_seed: u64) -> Option<PreparedFrame> {
     let c = &cfg.camera;
     let joints = c.observation_pose_rad;
-    let cam = camera_model(cfg, &joints);
+    let cam_base = camera_model(cfg, &joints);
+    let cam = BinPlacement::of(cfg).camera_to_bin(&cam_base);
     let min_pixels = (c.width * c.height / 500).max(20);
     let noise = Noise {
         sigma_m: c.noise_sigma_m as f32,

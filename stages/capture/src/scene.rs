@@ -1,16 +1,18 @@
-//! Procedural warehouse bin scenes and their ray-cast L515 depth frames.
+//! Procedural warehouse bin scenes and their ray-cast depth frames.
 //!
-//! A scene is a shelf bin whose open face looks toward the robot (-x of the base), holding
-//! 1-3 cuboids and cylinders with the thesis' size ranges (FACTS.md section 1). Objects are
-//! placed by rejection sampling in a stable resting pose (a cuboid face down, a cylinder
-//! standing or lying) on the bin floor or on the flat top of another object, with a random
-//! yaw; candidate placements whose axis-aligned boxes overlap an existing object's are
-//! rejected, so objects never interpenetrate. Physics settling comes with the simulator.
+//! Everything here is in the bin frame (`dynamo_rt_config::cell`): x into the bin from its
+//! opening at x = 0, z up from the floor at z = 0. A scene holds 1-3 of the original
+//! DYNAMO-GRASP objects ([`CATALOGUE`]: six cylinders, four cuboids, with their five weight
+//! variants), one object 5 %, two 50 %, three 45 % of the time, as the original spawns them.
+//! [`generate_scene`] places them by rejection sampling in a stable resting pose (a cuboid
+//! face down, a cylinder standing or lying) on the floor or on the flat top of another
+//! object, with a random yaw, never interpenetrating: scenes the capture stage can show
+//! without physics. The simulator drops the same objects in random orientations instead and
+//! lets physics settle them, as the original does.
 //!
-//! Rendering casts one ray per pixel from the camera (pose = FK(q) * hand-eye): the nearest
-//! hit among objects, the bin interior walls (back, floor, ceiling, sides) and the shelf front
-//! around the opening gives the depth along the optical axis and the instance id.
-//! Everything is deterministic per seed.
+//! Rendering casts one ray per pixel from the camera: the nearest hit among objects, the bin
+//! interior walls (back, floor, ceiling, sides) and the pod front around the opening gives the
+//! depth along the optical axis and the instance id. Everything is deterministic per seed.
 
 use glam::{Mat3, Vec3};
 use rand::{Rng, SeedableRng};
@@ -37,11 +39,80 @@ pub enum Shape {
     },
 }
 
+/// One object of the original's object set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CatalogueObject {
+    /// The original's model name.
+    pub name: &'static str,
+    /// Geometry.
+    pub shape: Shape,
+    /// Mass of the lightest of its five weight variants, kilograms.
+    pub mass_kg: f32,
+}
+
+const fn cylinder(name: &'static str, radius: f32, height: f32, mass_kg: f32) -> CatalogueObject {
+    CatalogueObject {
+        name,
+        shape: Shape::Cylinder {
+            radius,
+            half_height: height * 0.5,
+        },
+        mass_kg,
+    }
+}
+
+const fn cuboid(name: &'static str, x: f32, y: f32, z: f32, mass_kg: f32) -> CatalogueObject {
+    CatalogueObject {
+        name,
+        shape: Shape::Cuboid {
+            half: Vec3::new(x * 0.5, y * 0.5, z * 0.5),
+        },
+        mass_kg,
+    }
+}
+
+/// The original DYNAMO-GRASP object set (`assets/urdf_models/models/*_1/model.urdf`: collision
+/// geometry and mass of the first weight variant; the others weigh 5, 10, 15 and 20 g more).
+pub const CATALOGUE: [CatalogueObject; 10] = [
+    cylinder("orange_cylinder", 0.0334, 0.107, 0.216),
+    cuboid("centrum_box", 0.11, 0.055, 0.055, 0.198),
+    cylinder("green_cylinder", 0.0355, 0.138, 0.296),
+    cylinder("small_health_bottle", 0.0282, 0.099, 0.108),
+    cuboid("pizza_cutter", 0.135, 0.105, 0.077, 0.222),
+    cylinder("calcium_bottle", 0.0403, 0.135, 0.592),
+    cylinder("kyolic_bottle", 0.03915, 0.107, 0.214),
+    cuboid("realsense_box", 0.165, 0.096, 0.052, 0.110),
+    cylinder("cream_cylinder", 0.0463, 0.108, 0.510),
+    cuboid("honey_box", 0.148, 0.059, 0.056, 0.400),
+];
+
+/// Extra mass of the weight variants over the first, kilograms.
+pub const WEIGHT_VARIANTS_KG: [f32; 5] = [0.0, 0.005, 0.010, 0.015, 0.020];
+
+/// Cumulative probabilities of 1, 2 and 3 objects in a scene (the original's [0.05, 0.55, 1]).
+pub const OBJECT_COUNT_CDF: [f64; 3] = [0.05, 0.55, 1.0];
+
+/// Draw the number of objects and which ones (distinct), each with a weight variant.
+pub fn draw_objects(rng: &mut ChaCha8Rng) -> Vec<(CatalogueObject, f32)> {
+    let u: f64 = rng.random();
+    let count = OBJECT_COUNT_CDF.iter().position(|&p| u < p).unwrap_or(2) + 1;
+    let mut pool: Vec<usize> = (0..CATALOGUE.len()).collect();
+    (0..count)
+        .map(|_| {
+            let k = pool.remove(rng.random_range(0..pool.len()));
+            let variant = WEIGHT_VARIANTS_KG[rng.random_range(0..WEIGHT_VARIANTS_KG.len())];
+            (CATALOGUE[k], CATALOGUE[k].mass_kg + variant)
+        })
+        .collect()
+}
+
 /// One object in the bin.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SceneObject {
     /// Instance id in the mask.
     pub id: u8,
+    /// The catalogue name.
+    pub name: &'static str,
     /// Geometry.
     pub shape: Shape,
     /// Orientation, local -> base.
@@ -52,7 +123,8 @@ pub struct SceneObject {
     pub mass_kg: f32,
 }
 
-/// The bin interior, an axis-aligned box in the base frame; the face at `min.x` is open.
+/// The bin interior in the bin frame: `[0, depth] x [-width/2, width/2] x [0, height]`; the
+/// face at x = 0 is open, z = 0 is the floor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Bin {
     /// Interior lower corner.
@@ -62,13 +134,12 @@ pub struct Bin {
 }
 
 impl Bin {
-    /// From the reach config's bin centre and size.
-    pub fn from_center_size(center: [f64; 3], size: [f64; 3]) -> Self {
-        let c = Vec3::new(center[0] as f32, center[1] as f32, center[2] as f32);
-        let h = Vec3::new(size[0] as f32, size[1] as f32, size[2] as f32) * 0.5;
+    /// The interior of a bin of `size` = (depth, width, height), metres.
+    pub fn from_size(size: [f64; 3]) -> Self {
+        let s = Vec3::new(size[0] as f32, size[1] as f32, size[2] as f32);
         Self {
-            min: c - h,
-            max: c + h,
+            min: Vec3::new(0.0, -s.y * 0.5, 0.0),
+            max: Vec3::new(s.x, s.y * 0.5, s.z),
         }
     }
 }
@@ -293,58 +364,49 @@ fn aabb_overlap(a: &SceneObject, b: &SceneObject, margin: f32) -> bool {
     d.x < ha.x + hb.x + margin && d.y < ha.y + hb.y + margin && d.z < ha.z + hb.z + margin
 }
 
-/// Draw one object with the thesis' size ranges (cylinder r 26-46.3 mm, h 95-155 mm,
-/// 118-602 g; cuboid 112-165 x 55-102 x 55-95 mm) in a random stable resting orientation.
-fn random_object(rng: &mut ChaCha8Rng, id: u8) -> SceneObject {
+/// A catalogue object in a random stable resting orientation (a cuboid on one of its faces, a
+/// cylinder standing or lying) with a random yaw.
+fn resting_object(
+    rng: &mut ChaCha8Rng,
+    id: u8,
+    kind: CatalogueObject,
+    mass_kg: f32,
+) -> SceneObject {
     let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-    if rng.random_bool(0.5) {
-        let half = Vec3::new(
-            rng.random_range(0.112..0.165),
-            rng.random_range(0.055..0.102),
-            rng.random_range(0.055..0.095),
-        ) * 0.5;
-        let axis = rng.random_range(0..3usize);
-        let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-        let volume = 8.0 * half.x * half.y * half.z;
-        SceneObject {
-            id,
-            shape: Shape::Cuboid { half },
-            rotation: rot_z(yaw) * align_axis_up(axis, sign),
-            position: Vec3::ZERO,
-            mass_kg: (volume * rng.random_range(300.0..700.0)).clamp(0.1, 1.5),
+    let base = match kind.shape {
+        Shape::Cuboid { .. } => {
+            let axis = rng.random_range(0..3usize);
+            let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            align_axis_up(axis, sign)
         }
-    } else {
-        let radius = rng.random_range(0.026..0.0463);
-        let height = rng.random_range(0.095..0.155);
-        let standing = rng.random_bool(0.5);
-        let base = if standing {
-            Mat3::IDENTITY
-        } else {
-            Mat3::from_rotation_x(std::f32::consts::FRAC_PI_2)
-        };
-        SceneObject {
-            id,
-            shape: Shape::Cylinder {
-                radius,
-                half_height: height * 0.5,
-            },
-            rotation: rot_z(yaw) * base,
-            position: Vec3::ZERO,
-            mass_kg: rng.random_range(0.118..0.602),
+        Shape::Cylinder { .. } => {
+            if rng.random_bool(0.5) {
+                Mat3::IDENTITY
+            } else {
+                Mat3::from_rotation_x(std::f32::consts::FRAC_PI_2)
+            }
         }
+    };
+    SceneObject {
+        id,
+        name: kind.name,
+        shape: kind.shape,
+        rotation: rot_z(yaw) * base,
+        position: Vec3::ZERO,
+        mass_kg,
     }
 }
 
 /// Generate a scene deterministically from a seed.
 pub fn generate_scene(seed: u64, bin: Bin) -> Scene {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let count = rng.random_range(1..=3usize);
-    let mut objects: Vec<SceneObject> = Vec::with_capacity(count);
+    let drawn = draw_objects(&mut rng);
+    let mut objects: Vec<SceneObject> = Vec::with_capacity(drawn.len());
     let margin = 0.002;
-    for k in 0..count {
+    for (k, &(kind, mass_kg)) in drawn.iter().enumerate() {
         let id = FIRST_OBJECT_ID + k as u8;
         'attempts: for _ in 0..200 {
-            let mut obj = random_object(&mut rng, id);
+            let mut obj = resting_object(&mut rng, id, kind, mass_kg);
             let h = obj.aabb_half();
             let (lo, hi) = (bin.min + h + margin, bin.max - h - margin);
             if lo.x >= hi.x || lo.y >= hi.y {
@@ -387,6 +449,7 @@ pub fn generate_scene(seed: u64, bin: Bin) -> Scene {
         // function total anyway with a centred small box.
         objects.push(SceneObject {
             id: FIRST_OBJECT_ID,
+            name: "fallback_box",
             shape: Shape::Cuboid {
                 half: Vec3::new(0.06, 0.03, 0.03),
             },
@@ -494,7 +557,7 @@ mod tests {
     use super::*;
 
     fn bin() -> Bin {
-        Bin::from_center_size([0.75, -0.18, 0.30], [0.30, 0.40, 0.25])
+        Bin::from_size([0.149, 0.2275, 0.2212])
     }
 
     #[test]
@@ -529,6 +592,7 @@ mod tests {
     fn ray_hits_box_front_face_at_expected_depth() {
         let obj = SceneObject {
             id: 1,
+            name: "test_box",
             shape: Shape::Cuboid {
                 half: Vec3::splat(0.05),
             },

@@ -26,7 +26,7 @@ use dynamo_pipeline::frames::*;
 use dynamo_pipeline::runtime::{Stage, StageEnv};
 use dynamo_pipeline::transport::{EdgeSubscriber, InSample};
 use dynamo_pipeline::PipelineError;
-use dynamo_rt_config::{ClusterConfig, InferConfig};
+use dynamo_rt_config::{ClusterConfig, InferConfig, ToolConfig};
 
 /// How far (cells) to look for a valid target cell when a candidate falls on a hole.
 const HOLE_SEARCH_CELLS: i32 = 6;
@@ -247,11 +247,12 @@ impl ClusterStage {
         env: &StageEnv,
         cfg: &ClusterConfig,
         infer: &InferConfig,
+        tool: &ToolConfig,
     ) -> Result<Self, PipelineError> {
         Ok(Self {
             selector: Selector::new(cfg),
             cfg: cfg.clone(),
-            seal: SealParams::from_config(infer),
+            seal: SealParams::new(infer, tool),
             normal_radius_m: infer.normal_radius_m as f32,
             tensors: env.transport.subscriber::<CropTensor>(env.node)?,
             held: None,

@@ -99,6 +99,8 @@ fn covariance(s: &[f64; 10]) -> [[f64; 3]; 3] {
 pub struct NormalMap {
     /// Summed-area tables, (GRID+1)^2 entries of 10 moments each.
     sat: Vec<[f64; 10]>,
+    /// The point the moments are taken about (conditioning).
+    reference: [f32; 3],
     /// Unit normal per cell (camera frame), valid where `has_normal`.
     pub normals: Vec<[f32; 3]>,
     /// 1 where a normal was computed.
@@ -116,6 +118,7 @@ impl NormalMap {
     pub fn new() -> Self {
         Self {
             sat: vec![[0.0; 10]; (GRID + 1) * (GRID + 1)],
+            reference: [0.0; 3],
             normals: vec![[0.0; 3]; GRID_CELLS],
             has_normal: vec![0; GRID_CELLS],
         }
@@ -126,6 +129,7 @@ impl NormalMap {
         let w = GRID + 1;
         // Moments relative to a reference point keep the f64 sums well conditioned.
         let reference = reference_point(t);
+        self.reference = reference;
         for r in 0..GRID {
             let mut row = [0.0f64; 10];
             for c in 0..GRID {
@@ -160,11 +164,7 @@ impl NormalMap {
                 ((radius_m / cell_size_m(t, p[2])).round() as usize).clamp(MIN_HALF, MAX_HALF);
             let (r0, r1) = (r.saturating_sub(half), (r + half + 1).min(GRID));
             let (c0, c1) = (c.saturating_sub(half), (c + half + 1).min(GRID));
-            let mut s = [0.0f64; 10];
-            for (k, v) in s.iter_mut().enumerate() {
-                *v = self.sat[r1 * w + c1][k] - self.sat[r0 * w + c1][k] - self.sat[r1 * w + c0][k]
-                    + self.sat[r0 * w + c0][k];
-            }
+            let s = self.window_moments(r0, c0, r1, c1);
             if s[0] < MIN_POINTS {
                 continue;
             }
@@ -175,10 +175,78 @@ impl NormalMap {
         }
     }
 
+    /// Moment sums of the target surface points in rows `r0..r1`, columns `c0..c1`, about
+    /// [`Self::reference`] (n, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz), in O(1).
+    pub fn window_moments(&self, r0: usize, c0: usize, r1: usize, c1: usize) -> [f64; 10] {
+        let w = GRID + 1;
+        let mut s = [0.0f64; 10];
+        for (k, v) in s.iter_mut().enumerate() {
+            *v = self.sat[r1 * w + c1][k] - self.sat[r0 * w + c1][k] - self.sat[r1 * w + c0][k]
+                + self.sat[r0 * w + c0][k];
+        }
+        s
+    }
+
+    /// The point the moments of the last [`Self::compute`] are taken about.
+    pub fn reference(&self) -> [f32; 3] {
+        self.reference
+    }
+
     /// The normal of a cell, if computed.
     pub fn get(&self, cell: usize) -> Option<[f32; 3]> {
         (self.has_normal[cell] != 0).then(|| self.normals[cell])
     }
+}
+
+/// Moment sums of the target surface points in rows `r0..r1`, columns `c0..c1` about
+/// `reference`, summed directly (what [`NormalMap::window_moments`] gives from its tables).
+pub fn window_moments_direct(
+    t: &CropTensor,
+    (r0, c0, r1, c1): (usize, usize, usize, usize),
+    reference: [f32; 3],
+) -> [f64; 10] {
+    let mut s = [0.0f64; 10];
+    for r in r0..r1 {
+        for c in c0..c1 {
+            let k = r * GRID + c;
+            if !is_surface(t, k) {
+                continue;
+            }
+            let q = t.point(k);
+            let (x, y, z) = (
+                (q[0] - reference[0]) as f64,
+                (q[1] - reference[1]) as f64,
+                (q[2] - reference[2]) as f64,
+            );
+            let m = [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z];
+            for i in 0..10 {
+                s[i] += m[i];
+            }
+        }
+    }
+    s
+}
+
+/// A plane through the points whose moments (about `reference`) are `s`: the centroid
+/// (absolute, metres) and the unit normal, or `None` with fewer than three points.
+pub fn plane_from_moments(
+    s: &[f64; 10],
+    reference: [f32; 3],
+) -> Option<([f64; 3], Option<[f64; 3]>)> {
+    if s[0] < 3.0 {
+        return None;
+    }
+    let centroid = [
+        reference[0] as f64 + s[1] / s[0],
+        reference[1] as f64 + s[2] / s[0],
+        reference[2] as f64 + s[3] / s[0],
+    ];
+    Some((centroid, smallest_eigenvector(covariance(s))))
+}
+
+/// Metres spanned by one grid cell at depth `z` (public for window sizing).
+pub fn cell_size_at(t: &CropTensor, z: f32) -> f32 {
+    cell_size_m(t, z)
 }
 
 fn reference_point(t: &CropTensor) -> [f32; 3] {

@@ -28,7 +28,7 @@ use dynamo_pipeline::frames::{
 };
 use dynamo_pipeline::runtime::Stage;
 use dynamo_pipeline::PipelineError;
-use dynamo_rt_config::{InferConfig, Scorer as ScorerKind};
+use dynamo_rt_config::{InferConfig, Scorer as ScorerKind, ToolConfig};
 use seal::SealParams;
 
 /// Wire code of each scorer in [`AffordanceMaps::scorer`].
@@ -79,7 +79,7 @@ pub struct Scorer {
 
 impl Scorer {
     /// Build the configured scorer; fails (at start-up) for an unavailable backend.
-    pub fn new(cfg: &InferConfig) -> Result<Self, PipelineError> {
+    pub fn new(cfg: &InferConfig, tool: &ToolConfig) -> Result<Self, PipelineError> {
         let model = match cfg.scorer {
             ScorerKind::Model if cfg.model_path.is_empty() => Some(onnx::OnnxModel::from_bytes(
                 SHIPPED_MODEL_ONNX,
@@ -95,7 +95,7 @@ impl Scorer {
         Ok(Self {
             kind: cfg.scorer,
             model,
-            params: SealParams::from_config(cfg),
+            params: SealParams::new(cfg, tool),
             normal_radius_m: cfg.normal_radius_m as f32,
             normals: NormalMap::new(),
         })
@@ -142,9 +142,9 @@ pub struct InferStage {
 
 impl InferStage {
     /// Build (and validate) the scorer at start-up.
-    pub fn new(cfg: &InferConfig) -> Result<Self, PipelineError> {
+    pub fn new(cfg: &InferConfig, tool: &ToolConfig) -> Result<Self, PipelineError> {
         Ok(Self {
-            scorer: Scorer::new(cfg)?,
+            scorer: Scorer::new(cfg, tool)?,
         })
     }
 }

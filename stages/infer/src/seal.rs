@@ -1,22 +1,46 @@
 //! DexNet-3.0-style analytic seal quality: the suction deformation score S_deform.
 //!
-//! For a contact point p with surface normal n (approach a = -n), as the original simulator
-//! computes it (FACTS.md sections 1 and 3):
+//! For a contact point p and an approach axis a (unit, into the surface), as the original
+//! simulator computes it (FACTS.md sections 1 and 3):
 //! 1. eight rim points on a circle of the cup radius (20 mm) around p, every 45 deg, in the
-//!    plane perpendicular to the approach;
-//! 2. each rim point is projected onto the surface along the approach: its camera pixel is
-//!    looked up in the tensor and the lateral (tangential) miss is corrected twice, a
-//!    fixed-point search for where the approach line through the rim point meets the surface;
-//! 3. the score is 0 if a rim point falls off the target, or if the summed lateral miss after
-//!    projection exceeds 8 mm (no surface under the rim), or if the approach is more than the
-//!    configured angle from the optical axis (DexNet: 30 deg);
-//! 4. otherwise `S = 1 - max_i min(1, |h_i - h_min| / cup_height)`, with h_i each rim
-//!    contact's height along the approach.
+//!    plane perpendicular to a;
+//! 2. each rim point's *height*: where the line through it along a meets the target surface
+//!    ([`RimSurface`]); no target there (the rim falls off the object) gives S = 0;
+//! 3. `S = 1 - max_i min(1, |h_i - h_min| / cup_height)` ([`score_from_rim_heights`]).
 //!
-//! The full map is computed at every target cell (no 8 mm sub-grid): ~24 table look-ups per
-//! cell, a few ms for a whole 256x256 map on one core (see `dynamo bench cluster`).
+//! [`deform_score`] is that function; the pipeline and the simulator differ only in the
+//! surface it measures. The pipeline's ([`TensorSurface`], on the crop tensor) finds the cell
+//! under each rim point by a fixed-point search along a, matching a rim point that falls just
+//! off the target to the nearest target point as the original does, then fits a plane to the
+//! target points within `rim_fit_radius_m` (6 mm, ~170 cells at 1.1 m) and intersects the rim
+//! line with it: one depth sample per rim point turns the camera's ~0.9 mm noise into a 0.06
+//! deficit on a flat face, the local fit into ~0.01. Near an edge, where the window would
+//! take in a second face, the window shrinks until the fitted plane passes through the 3x3
+//! patch under the rim. The original's flexion check applies to the matches: their summed
+//! lateral miss above 8 mm means no surface under the rim (S = 0); the DexNet-style scorer
+//! also rejects approaches more than 30 deg from the optical axis. The simulator's surface
+//! casts the rim rays onto the object's exact current geometry.
+//!
+//! The original measured S_deform with a camera in the gripper, along the gripper's axis at
+//! that moment (the back camera's optical axis on arrival at its first pre-grasp, the axis
+//! turned onto the measured normal at the second); [`seal_score_along`] along the same axes
+//! reproduces its recorded scores on the shared sample frames
+//! (`tests/seal_original_scenes.rs`). The pipeline scores along the approach it will
+//! execute, a = -normal.
+//!
+//! The full map is computed at every target cell with the plane fits from the normal map's
+//! summed-area tables (O(1) per rim point); single candidates sum their windows directly.
+//!
+//! The seal *scorer* ([`seal_map`], the DexNet 3.0 stand-in) multiplies S_deform with DexNet
+//! 3.0's second criterion, resistance to the gravity wrench (thesis 3.2.1), in
+//! SuctionNet-1Billion's form: the torque `m g d` of the target's weight about the contact,
+//! with d the distance from the target's centre of mass (estimated as the centroid of its
+//! visible points) to the suction axis, against the cup's limit `k r pi` (k = 15.6, r = 0.01
+//! m): `W = clamp(1 - m g d / (k r pi), 0, 1)`. Without it, a curved target (S ~ 0.8
+//! everywhere across a cylinder) leaves the scorer a flat plateau whose noisy maximum is an
+//! arbitrary point; with it the quality peaks where DexNet's does, over the mass.
 
-use dynamo_crop::normals::NormalMap;
+use dynamo_crop::normals::{cell_size_at, plane_from_moments, window_moments_direct, NormalMap};
 use dynamo_pipeline::frames::{CropTensor, GRID, GRID_CELLS};
 
 /// Rim points on the cup circle.
@@ -25,6 +49,18 @@ pub const RIM_POINTS: usize = 8;
 pub const MAX_LATERAL_SUM_M: f32 = 0.008;
 /// Fixed-point refinements of each rim projection.
 const REFINE_STEPS: usize = 2;
+/// Largest half-size of a rim fit window, cells.
+const MAX_FIT_HALF: usize = 8;
+/// Below this |n . a| the fitted plane is too steep to intersect; the sample's own height is
+/// used.
+const MIN_FIT_COS: f64 = 0.5;
+/// A fitted plane further than this from the centroid of the 3x3 patch under the rim took in
+/// a second face: the window shrinks, metres (about eight sigma of the patch's mean at the
+/// camera's 0.9 mm noise).
+const MAX_FIT_OFFSET_M: f64 = 0.0025;
+
+/// SuctionNet-1Billion's suction-cup torque limit `k r pi`, newton metres.
+pub const WRENCH_LIMIT_NM: f32 = 15.6 * 0.01 * std::f32::consts::PI;
 
 /// Seal-model parameters.
 #[derive(Debug, Clone, Copy)]
@@ -35,16 +71,27 @@ pub struct SealParams {
     pub cup_height_m: f32,
     /// Cosine of the largest approach angle to the optical axis.
     pub min_cos_optical: f32,
+    /// Radius of the plane fit giving each rim height, metres.
+    pub rim_fit_radius_m: f32,
+    /// Assumed target mass for the scorer's gravity-wrench term, kg (0 = none).
+    pub wrench_mass_kg: f32,
 }
 
 impl SealParams {
-    /// From the inference config.
-    pub fn from_config(c: &dynamo_rt_config::InferConfig) -> Self {
+    /// From the inference and tool configs.
+    pub fn new(infer: &dynamo_rt_config::InferConfig, tool: &dynamo_rt_config::ToolConfig) -> Self {
         Self {
-            cup_radius_m: c.cup_radius_m as f32,
-            cup_height_m: c.cup_height_m as f32,
-            min_cos_optical: (c.max_approach_angle_deg.to_radians() as f32).cos(),
+            cup_radius_m: tool.cup_radius_m as f32,
+            cup_height_m: tool.cup_height_m as f32,
+            min_cos_optical: (infer.max_approach_angle_deg.to_radians() as f32).cos(),
+            rim_fit_radius_m: infer.rim_fit_radius_m as f32,
+            wrench_mass_kg: infer.wrench_mass_kg as f32,
         }
+    }
+
+    /// From the whole configuration.
+    pub fn from_config(cfg: &dynamo_rt_config::Config) -> Self {
+        Self::new(&cfg.infer, &cfg.tool)
     }
 }
 
@@ -84,6 +131,87 @@ pub fn tangent_basis(n: [f32; 3]) -> ([f32; 3], [f32; 3]) {
     (t1, t2)
 }
 
+/// The eight rim points of a cup at `p` approaching along `a` (unit).
+pub fn rim_points(p: [f32; 3], a: [f32; 3], cup_radius_m: f32) -> [[f32; 3]; RIM_POINTS] {
+    let (t1, t2) = tangent_basis(a);
+    std::array::from_fn(|k| {
+        let ang = k as f32 * std::f32::consts::TAU / RIM_POINTS as f32;
+        let (s, c) = ang.sin_cos();
+        add(
+            p,
+            add(scale(t1, c * cup_radius_m), scale(t2, s * cup_radius_m)),
+        )
+    })
+}
+
+/// Where the line through a rim point along the approach meets the target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RimContact {
+    /// Distance along the approach from the rim point to the surface, metres (the rim
+    /// point's height; only differences between rim points matter).
+    pub height_m: f32,
+    /// How far sideways of the rim line the measured surface point lies, metres.
+    pub lateral_miss_m: f32,
+}
+
+/// A target surface the cup's rim is measured on.
+pub trait RimSurface {
+    /// The contact of the line `rim + t a`; `None` when there is no target surface under it.
+    fn contact(&mut self, rim: [f32; 3], a: [f32; 3]) -> Option<RimContact>;
+}
+
+/// S_deform of a cup at `p` approaching along `a` (unit, into the surface) on `surface`.
+/// 0 = no seal.
+pub fn deform_score(
+    surface: &mut impl RimSurface,
+    p: [f32; 3],
+    a: [f32; 3],
+    params: &SealParams,
+) -> f32 {
+    let mut heights = [0.0f32; RIM_POINTS];
+    let mut lateral_sum = 0.0f32;
+    for (h, rim) in heights
+        .iter_mut()
+        .zip(rim_points(p, a, params.cup_radius_m))
+    {
+        let Some(c) = surface.contact(rim, a) else {
+            return 0.0;
+        };
+        *h = c.height_m;
+        lateral_sum += c.lateral_miss_m;
+    }
+    if lateral_sum.is_nan() || lateral_sum > MAX_LATERAL_SUM_M {
+        return 0.0;
+    }
+    score_from_rim_heights(&heights, params.cup_height_m)
+}
+
+/// `S = 1 - max_i min(1, |h_i - h_min| / cup_height)` from the rim contacts' heights along
+/// the approach (metres).
+pub fn score_from_rim_heights(heights: &[f32; RIM_POINTS], cup_height_m: f32) -> f32 {
+    let h_min = heights.iter().copied().fold(f32::INFINITY, f32::min);
+    let worst = heights
+        .iter()
+        .map(|h| ((h - h_min).abs() / cup_height_m).min(1.0))
+        .fold(0.0f32, f32::max);
+    if worst.is_nan() {
+        return 0.0;
+    }
+    (1.0 - worst).clamp(0.0, 1.0)
+}
+
+/// The gravity-wrench resistance of a suction axis through `p` along `a` for a centre of
+/// mass at `com` (see the module docs).
+pub fn wrench_resistance(p: [f32; 3], a: [f32; 3], com: [f32; 3], mass_kg: f32) -> f32 {
+    if mass_kg <= 0.0 {
+        return 1.0;
+    }
+    let d = sub(com, p);
+    let off = sub(d, scale(a, dot(d, a)));
+    let dist = dot(off, off).sqrt();
+    (1.0 - mass_kg * 9.81 * dist / WRENCH_LIMIT_NM).clamp(0.0, 1.0)
+}
+
 /// The grid cell a camera-frame point projects to, if inside the grid.
 #[inline]
 fn cell_of_point(t: &CropTensor, q: [f32; 3]) -> Option<usize> {
@@ -115,65 +243,180 @@ fn is_target_surface(t: &CropTensor, cell: usize) -> bool {
     t.valid[cell] != 0 && t.data[3 * GRID_CELLS + cell] > 0.5
 }
 
-/// S_deform at point `p` with outward normal `n` (unit, toward the camera). 0 = no seal.
+/// The target surface cell nearest `cell` in the image within `radius` cells (`cell` itself
+/// when it is one): the original matches each rim point to the nearest target point and lets
+/// its flexion budget decide.
+fn nearest_target_cell(t: &CropTensor, cell: usize, radius: i32) -> Option<usize> {
+    if is_target_surface(t, cell) {
+        return Some(cell);
+    }
+    let (r0, c0) = ((cell / GRID) as i32, (cell % GRID) as i32);
+    let mut best: Option<(i32, usize)> = None;
+    for dr in -radius..=radius {
+        for dc in -radius..=radius {
+            let (r, c) = (r0 + dr, c0 + dc);
+            if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+                continue;
+            }
+            let k = r as usize * GRID + c as usize;
+            let d = dr * dr + dc * dc;
+            if is_target_surface(t, k) && best.is_none_or(|(bd, _)| d < bd) {
+                best = Some((d, k));
+            }
+        }
+    }
+    best.map(|(_, k)| k)
+}
+
+/// Where the plane fits' moments come from.
+#[derive(Clone, Copy)]
+pub enum FitMoments<'a> {
+    /// The normal map's summed-area tables (computed on the same tensor).
+    Tables(&'a NormalMap),
+    /// Summed over each window on the spot (single candidates).
+    Direct,
+}
+
+/// The crop tensor's target surface, measured with local plane fits (see the module docs).
+pub struct TensorSurface<'a> {
+    /// The tensor.
+    pub tensor: &'a CropTensor,
+    /// Where the fits' moments come from.
+    pub moments: FitMoments<'a>,
+    /// Fit radius, metres.
+    pub fit_radius_m: f32,
+}
+
+impl TensorSurface<'_> {
+    /// Moment sums of the target points in the window of half-size `half` around `cell`,
+    /// and the point they are taken about.
+    fn moments(&self, cell: usize, half: usize, q: [f32; 3]) -> ([f64; 10], [f32; 3]) {
+        let (r, c) = (cell / GRID, cell % GRID);
+        let window = (
+            r.saturating_sub(half),
+            c.saturating_sub(half),
+            (r + half + 1).min(GRID),
+            (c + half + 1).min(GRID),
+        );
+        match self.moments {
+            FitMoments::Tables(map) => (
+                map.window_moments(window.0, window.1, window.2, window.3),
+                map.reference(),
+            ),
+            FitMoments::Direct => (window_moments_direct(self.tensor, window, q), q),
+        }
+    }
+
+    /// The height along `a` of the plane fitted around `cell` where the rim line meets it;
+    /// `None` when the window's plane misses `centre` (the 3x3 patch around the cell) by
+    /// more than the tolerance: the window took in a second face.
+    fn fitted_height(
+        &self,
+        cell: usize,
+        half: usize,
+        (q, centre): ([f32; 3], [f64; 3]),
+        rim: [f32; 3],
+        a: [f32; 3],
+    ) -> Option<f32> {
+        let (s, reference) = self.moments(cell, half, q);
+        let (m, n) = match plane_from_moments(&s, reference) {
+            Some((m, Some(n))) => (m, n),
+            _ => return None,
+        };
+        let f = |v: [f32; 3]| [v[0] as f64, v[1] as f64, v[2] as f64];
+        let (a64, rim64) = (f(a), f(rim));
+        let na = n[0] * a64[0] + n[1] * a64[1] + n[2] * a64[2];
+        let off = n[0] * (centre[0] - m[0]) + n[1] * (centre[1] - m[1]) + n[2] * (centre[2] - m[2]);
+        if na.abs() < MIN_FIT_COS || off.abs() > MAX_FIT_OFFSET_M {
+            return None;
+        }
+        let d = [m[0] - rim64[0], m[1] - rim64[1], m[2] - rim64[2]];
+        Some(((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / na) as f32)
+    }
+}
+
+impl RimSurface for TensorSurface<'_> {
+    fn contact(&mut self, rim: [f32; 3], a: [f32; 3]) -> Option<RimContact> {
+        let t = self.tensor;
+        // How far (cells) a rim point may snap to the nearest target point: the whole
+        // flexion budget at the rim's depth.
+        let snap = ((MAX_LATERAL_SUM_M / cell_size_at(t, rim[2].max(1e-3)).max(1e-6)).ceil()
+            as i32)
+            .clamp(1, MAX_FIT_HALF as i32);
+        // Fixed-point search for the cell where the rim line meets the surface.
+        let mut aim = rim;
+        let mut found = None;
+        for _ in 0..=REFINE_STEPS {
+            let cell = nearest_target_cell(t, cell_of_point(t, aim)?, snap)?;
+            let q = t.point(cell);
+            let d = sub(q, rim);
+            let lateral = sub(d, scale(a, dot(d, a)));
+            found = Some((cell, q, lateral));
+            aim = sub(aim, lateral);
+        }
+        let (cell, q, lateral) = found?;
+        let lateral_miss_m = dot(lateral, lateral).sqrt();
+        // The local plane around that cell, intersected with the rim line; a window that
+        // took in a second face shrinks; the sample's own height is the last resort.
+        let mut half = ((self.fit_radius_m / cell_size_at(t, q[2]).max(1e-6)).ceil() as usize)
+            .clamp(1, MAX_FIT_HALF);
+        let (patch, reference) = self.moments(cell, 1, q);
+        let centre = match plane_from_moments(&patch, reference) {
+            Some((m, _)) => m,
+            None => [q[0] as f64, q[1] as f64, q[2] as f64],
+        };
+        let height_m = loop {
+            if let Some(h) = self.fitted_height(cell, half, (q, centre), rim, a) {
+                break h;
+            }
+            if half <= 1 {
+                break dot(sub(q, rim), a);
+            }
+            half /= 2;
+        };
+        Some(RimContact {
+            height_m,
+            lateral_miss_m,
+        })
+    }
+}
+
+/// S_deform on the tensor at `p` along approach `a` (unit), with the fit moments summed
+/// directly. No optical-axis limit: the measurement itself.
+pub fn seal_score_along(t: &CropTensor, p: [f32; 3], a: [f32; 3], params: &SealParams) -> f32 {
+    let mut surface = TensorSurface {
+        tensor: t,
+        moments: FitMoments::Direct,
+        fit_radius_m: params.rim_fit_radius_m,
+    };
+    deform_score(&mut surface, p, normalize(a), params)
+}
+
+/// The DexNet-style scorer's S_deform at `p` with outward normal `n` (unit, toward the
+/// camera): approach a = -n, 0 beyond the optical-axis limit.
 pub fn seal_score(t: &CropTensor, p: [f32; 3], n: [f32; 3], params: &SealParams) -> f32 {
+    seal_score_with(t, p, n, params, FitMoments::Direct)
+}
+
+fn seal_score_with(
+    t: &CropTensor,
+    p: [f32; 3],
+    n: [f32; 3],
+    params: &SealParams,
+    moments: FitMoments,
+) -> f32 {
     let approach = scale(n, -1.0);
     let optical_cos = approach[2] / dot(approach, approach).sqrt();
     // NaN (degenerate normal) fails too.
     if optical_cos.is_nan() || optical_cos < params.min_cos_optical {
         return 0.0;
     }
-    let (t1, t2) = tangent_basis(n);
-    let mut heights = [0.0f32; RIM_POINTS];
-    let mut lateral_sum = 0.0f32;
-    for (k, h) in heights.iter_mut().enumerate() {
-        let ang = k as f32 * std::f32::consts::TAU / RIM_POINTS as f32;
-        let (s, c) = ang.sin_cos();
-        let rim = add(
-            p,
-            add(
-                scale(t1, c * params.cup_radius_m),
-                scale(t2, s * params.cup_radius_m),
-            ),
-        );
-        let mut aim = rim;
-        let mut contact = None;
-        for _ in 0..=REFINE_STEPS {
-            let Some(cell) = cell_of_point(t, aim) else {
-                return 0.0;
-            };
-            if !is_target_surface(t, cell) {
-                return 0.0;
-            }
-            let q = t.point(cell);
-            let d = sub(q, rim);
-            let lateral = sub(d, scale(n, dot(d, n)));
-            contact = Some((q, lateral));
-            aim = sub(aim, lateral);
-        }
-        let (q, lateral) = contact.expect("at least one projection");
-        lateral_sum += dot(lateral, lateral).sqrt();
-        *h = dot(sub(q, p), approach);
-    }
-    if lateral_sum > MAX_LATERAL_SUM_M {
-        return 0.0;
-    }
-    score_from_rim_heights(&heights, params.cup_height_m)
-}
-
-/// `S = 1 - max_i min(1, |h_i - h_min| / cup_height)` from the rim contacts' heights along
-/// the approach (metres). Shared by the analytic scorer and the simulator, which measures
-/// the heights on the object's current surface at every physics step.
-pub fn score_from_rim_heights(heights: &[f32; RIM_POINTS], cup_height_m: f32) -> f32 {
-    let h_min = heights.iter().copied().fold(f32::INFINITY, f32::min);
-    let worst = heights
-        .iter()
-        .map(|h| ((h - h_min).abs() / cup_height_m).min(1.0))
-        .fold(0.0f32, f32::max);
-    if worst.is_nan() {
-        return 0.0;
-    }
-    (1.0 - worst).clamp(0.0, 1.0)
+    let mut surface = TensorSurface {
+        tensor: t,
+        moments,
+        fit_radius_m: params.rim_fit_radius_m,
+    };
+    deform_score(&mut surface, p, normalize(approach), params)
 }
 
 /// Seal scores at or below this form no seal at any force (the original's `force_threshold`).
@@ -195,11 +438,19 @@ pub fn seal_force_n(s_deform: f32) -> Option<(f32, f32)> {
     })
 }
 
-/// The seal map: S_deform at every target cell with a normal; 0 elsewhere.
+/// The seal scorer's map: S_deform times the gravity-wrench resistance at every target cell
+/// with a normal; 0 elsewhere. `normals` must have been computed on `t`.
 pub fn seal_map(t: &CropTensor, normals: &NormalMap, params: &SealParams, out: &mut [f32]) {
+    let all = normals.window_moments(0, 0, GRID, GRID);
+    let com = plane_from_moments(&all, normals.reference())
+        .map(|(c, _)| [c[0] as f32, c[1] as f32, c[2] as f32]);
     for (cell, o) in out.iter_mut().enumerate().take(GRID_CELLS) {
-        *o = match normals.get(cell) {
-            Some(n) if is_target_surface(t, cell) => seal_score(t, t.point(cell), n, params),
+        *o = match (normals.get(cell), com) {
+            (Some(n), Some(com)) if is_target_surface(t, cell) => {
+                let p = t.point(cell);
+                let s = seal_score_with(t, p, n, params, FitMoments::Tables(normals));
+                s * wrench_resistance(p, scale(n, -1.0), com, params.wrench_mass_kg)
+            }
             _ => 0.0,
         };
     }
@@ -214,6 +465,8 @@ mod tests {
     const FX: f32 = 700.0;
 
     #[test]
+    // The original's coefficients, digit for digit.
+    #[allow(clippy::excessive_precision)]
     fn seal_force_follows_the_code_branches() {
         // A poorer seal needs more force; the branches meet the original's numbers.
         let (f100, _) = seal_force_n(1.0).unwrap();
@@ -233,11 +486,16 @@ mod tests {
         assert_eq!(score_from_rim_heights(&tilted, 0.023), 0.0);
     }
 
-    /// A metric-mode tensor of a camera (fx = 700, 1 px per cell, principal point at the grid
-    /// centre) looking at a surface given as depth along each ray (`None` = no target).
     fn tensor(depth: impl Fn(f32, f32) -> Option<f32>) -> Box<CropTensor> {
+        tensor_fx(FX, depth)
+    }
+
+    /// A metric-mode tensor of a camera (focal length `fx`, 1 px per cell, principal point at
+    /// the grid centre) looking at a surface given as depth along each ray (`None` = no
+    /// target).
+    fn tensor_fx(fx: f32, depth: impl Fn(f32, f32) -> Option<f32>) -> Box<CropTensor> {
         let mut t = boxed_zeroed::<CropTensor>();
-        t.intrinsics = [FX, FX, 128.0, 128.0];
+        t.intrinsics = [fx, fx, 128.0, 128.0];
         t.mode = 1;
         t.grid_to_pixel = GridToPixel {
             origin_u: 0.0,
@@ -248,7 +506,7 @@ mod tests {
         for r in 0..GRID {
             for c in 0..GRID {
                 let cell = r * GRID + c;
-                let (dx, dy) = ((c as f32 - 128.0) / FX, (r as f32 - 128.0) / FX);
+                let (dx, dy) = ((c as f32 - 128.0) / fx, (r as f32 - 128.0) / fx);
                 if let Some(z) = depth(dx, dy) {
                     t.data[cell] = dx * z;
                     t.data[GRID_CELLS + cell] = dy * z;
@@ -266,6 +524,8 @@ mod tests {
             cup_radius_m: 0.02,
             cup_height_m: 0.023,
             min_cos_optical: 30f32.to_radians().cos(),
+            rim_fit_radius_m: 0.006,
+            wrench_mass_kg: 0.0,
         }
     }
 
@@ -294,6 +554,92 @@ mod tests {
     }
 
     #[test]
+    fn noisy_flat_face_still_seals() {
+        // A flat face 1.1 m away with 0.9 mm of Gaussian depth noise, seen by the original
+        // camera (fx = 914, 1.2 mm per cell): one sample per rim point would cost ~0.1.
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let noise = rand_distr::Normal::new(0.0f32, 0.0009).unwrap();
+        let mut depth = vec![0.0f32; GRID_CELLS];
+        for d in depth.iter_mut() {
+            *d = 1.1 + noise.sample(&mut rng);
+        }
+        const FX_ORIGINAL: f32 = 914.0148;
+        let t = tensor_fx(FX_ORIGINAL, |dx, dy| {
+            let (c, r) = (
+                (dx * FX_ORIGINAL + 128.0).round() as usize,
+                (dy * FX_ORIGINAL + 128.0).round() as usize,
+            );
+            Some(depth[r.min(GRID - 1) * GRID + c.min(GRID - 1)])
+        });
+        let mut map = NormalMap::new();
+        map.compute(&t, 0.025);
+        let mut out = vec![0.0f32; GRID_CELLS];
+        seal_map(&t, &map, &params(), &mut out);
+        let mut worst = 1.0f32;
+        for r in (60..200).step_by(10) {
+            for c in (60..200).step_by(10) {
+                let cell = r * GRID + c;
+                let n = map.get(cell).expect("normal");
+                let direct = seal_score(&t, t.point(cell), n, &params());
+                assert!(
+                    (direct - out[cell]).abs() < 1e-3,
+                    "{direct} vs map {}",
+                    out[cell]
+                );
+                worst = worst.min(direct);
+            }
+        }
+        assert!(
+            worst >= 0.98,
+            "a flat face with 0.9 mm noise scores {worst}"
+        );
+    }
+
+    #[test]
+    fn tilted_face_scores_along_the_optical_axis_as_the_original_measured() {
+        // A flat face turned 8 deg about the vertical: along its normal it seals, along the
+        // optical axis the rim spans 40 mm * tan 8 deg = 5.6 mm of depth, S = 0.76.
+        let tan8 = 8f32.to_radians().tan();
+        let t = tensor(|dx, _| Some(1.1 / (1.0 - tan8 * dx)));
+        assert!(score_at(&t, 128, 128) > 0.99);
+        let s = seal_score_along(&t, t.point(128 * GRID + 128), [0.0, 0.0, 1.0], &params());
+        assert!((s - (1.0 - 0.04 * tan8 / 0.023)).abs() < 0.01, "S = {s}");
+    }
+
+    #[test]
+    fn an_edge_does_not_bend_the_rim_fit() {
+        // A vertical face whose upper part recedes steeply (the top face of a box seen from
+        // above): rim points near the edge must not be pulled by the receding points.
+        // At 0.5 m and fx = 700 a cell is 0.71 mm; the edge is at dy = -0.02, row 114; the
+        // cup (20 mm = 28 rows) centred at row 145 keeps its top rim point 3 rows (2 mm) below
+        // the edge, inside the 6 mm fit radius of the receding surface.
+        let t = tensor(|_, dy| {
+            Some(if dy < -0.02 {
+                0.5 + 4.0 * (-dy - 0.02)
+            } else {
+                0.5
+            })
+        });
+        let s = score_at(&t, 145, 128);
+        assert!(s > 0.97, "a flat face 2 mm below an edge scores {s}");
+    }
+
+    #[test]
+    fn wrench_term_prefers_the_axis_through_the_centre_of_mass() {
+        let com = [0.0, 0.0, 0.55];
+        let on = wrench_resistance([0.0, 0.0, 0.5], [0.0, 0.0, 1.0], com, 0.3);
+        let off = wrench_resistance([0.05, 0.0, 0.5], [0.0, 0.0, 1.0], com, 0.3);
+        assert_eq!(on, 1.0);
+        assert!((off - (1.0 - 0.3 * 9.81 * 0.05 / WRENCH_LIMIT_NM)).abs() < 1e-5);
+        assert_eq!(
+            wrench_resistance([0.05, 0.0, 0.5], [0.0, 0.0, 1.0], com, 0.0),
+            1.0
+        );
+    }
+
+    #[test]
     fn thin_cylinder_scores_clearly_lower() {
         // Radius 15 mm < 20 mm cup radius; a 60 mm cylinder for contrast.
         let thin = score_at(&cylinder(0.015, 0.4), 128, 128);
@@ -306,7 +652,8 @@ mod tests {
     fn near_the_edge_scores_zero() {
         // Target = plane only for dx < 0 (x < 0 at z = 0.5): the edge is at column 128.
         let t = tensor(|dx, _| (dx < 0.0).then_some(0.5));
-        // 10 mm from the edge at z = 0.5: 10 mm * 700 / 0.5 = 14 px.
+        // 10 mm from the edge at z = 0.5: 10 mm * 700 / 0.5 = 14 px; the rim misses the
+        // target by 10 mm, more than the 8 mm flexion budget.
         assert_eq!(score_at(&t, 128, 128 - 14), 0.0);
         // 30 mm from the edge: the whole rim is on the target.
         assert!(score_at(&t, 128, 128 - 42) > 0.99);

@@ -1,15 +1,27 @@
-//! Tool and wrist clearance against the bin walls.
+//! Arm and tool clearance against the pod.
 //!
-//! The bin is its interior box (base frame) with five walls of the configured thickness
-//! around it; the face toward -x is open. The arm's last links are capsules (a segment with a
-//! radius): the EPick body from the flange to just short of the cup, the cup itself, and the
-//! wrist from wrist 2 to the flange. A capsule collides with a wall when the segment's
-//! distance to the wall box is below its radius (segment sampled every 5 mm, exact point-box
-//! distance at each sample).
+//! The pod is modelled in the bin frame (`dynamo_rt_config::cell`: x into the bin from its
+//! opening at x = 0, z up from its floor): the bin's interior is free, and around it five
+//! solid slabs `pod_margin_m` thick stand for the back plane, the shelf below, the shelf above
+//! and the two neighbouring dividers. The slabs start at the opening's plane (x = 0), so the
+//! arm may move freely in front of the pod but must enter through the bin's own opening; the
+//! neighbouring bins count as solid (an arm link has no business in them).
+//!
+//! Links are checked two ways:
+//! - the arm's links (upper arm, forearm, the three wrist housings) as capsules, a segment
+//!   with a radius, sampled every 5 mm: conservative at their round ends, which never come
+//!   near the pod before the tool does;
+//! - the tool's parts (EPick body, rod, cup) as flat-ended cylinders, because the cup's face
+//!   touches the object and the body's front face stops 73 mm behind it: rings of points
+//!   around the axis every 5 mm and the two end discs, each tested against the slabs grown by
+//!   the clearance. A capsule bound rejects far-away parts first.
+//!
+//! A link "hits" a wall when it comes closer than `clearance_m`; the first (link, wall) found
+//! is reported, in link order from the tool tip to the shoulder.
 
-use nalgebra::Vector3;
+use nalgebra::{Isometry3, Point3, Vector3};
 
-/// An axis-aligned box, base frame, metres.
+/// An axis-aligned box (bin frame), metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Aabb {
     /// Lower corner.
@@ -30,69 +42,23 @@ impl Aabb {
     }
 }
 
-/// A capsule: segment a-b with a radius.
-#[derive(Debug, Clone, Copy)]
-pub struct Capsule {
-    /// Segment start.
-    pub a: Vector3<f64>,
-    /// Segment end.
-    pub b: Vector3<f64>,
-    /// Radius, metres.
-    pub radius: f64,
-}
-
-/// The five walls of a bin whose interior is `[min, max]`, open toward -x.
-pub fn bin_walls(center: [f64; 3], size: [f64; 3], wall: f64) -> [Aabb; 5] {
-    let c = Vector3::from(center);
-    let h = Vector3::from(size) * 0.5;
-    let (lo, hi) = (c - h, c + h);
-    let w = wall;
-    [
-        // back (+x)
-        Aabb {
-            min: Vector3::new(hi.x, lo.y - w, lo.z - w),
-            max: Vector3::new(hi.x + w, hi.y + w, hi.z + w),
-        },
-        // floor
-        Aabb {
-            min: Vector3::new(lo.x, lo.y - w, lo.z - w),
-            max: Vector3::new(hi.x + w, hi.y + w, lo.z),
-        },
-        // ceiling
-        Aabb {
-            min: Vector3::new(lo.x, lo.y - w, hi.z),
-            max: Vector3::new(hi.x + w, hi.y + w, hi.z + w),
-        },
-        // -y side
-        Aabb {
-            min: Vector3::new(lo.x, lo.y - w, lo.z - w),
-            max: Vector3::new(hi.x + w, lo.y, hi.z + w),
-        },
-        // +y side
-        Aabb {
-            min: Vector3::new(lo.x, hi.y, lo.z - w),
-            max: Vector3::new(hi.x + w, hi.y + w, hi.z + w),
-        },
-    ]
-}
-
-/// The walls of [`bin_walls`], in its order.
+/// The pod's solid parts around the bin, in [`PodWalls::boxes`] order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Wall {
-    /// The back wall, opposite the opening.
+    /// The back plane, opposite the opening.
     Back,
-    /// The floor.
+    /// The bin's floor (the shelf plate below).
     Floor,
-    /// The ceiling (the shelf above).
+    /// The bin's ceiling (the shelf plate above).
     Ceiling,
-    /// The side wall toward -y.
+    /// The divider toward bin -y.
     SideMinusY,
-    /// The side wall toward +y.
+    /// The divider toward bin +y.
     SidePlusY,
 }
 
 impl Wall {
-    /// Every wall, in [`bin_walls`] order.
+    /// Every wall, in [`PodWalls::boxes`] order.
     pub const ALL: [Wall; 5] = [
         Wall::Back,
         Wall::Floor,
@@ -113,49 +79,197 @@ impl Wall {
     }
 }
 
-/// True if the capsule comes closer than its radius to any wall.
-pub fn capsule_hits(capsule: &Capsule, walls: &[Aabb]) -> bool {
-    first_wall_hit(capsule, walls).is_some()
+/// A capsule (segment with radius) or a flat-ended cylinder, base frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkShape {
+    /// Axis start.
+    pub a: Vector3<f64>,
+    /// Axis end.
+    pub b: Vector3<f64>,
+    /// Radius, metres.
+    pub radius: f64,
+    /// Flat ends (a cylinder) instead of round ones (a capsule).
+    pub flat_ends: bool,
 }
 
-/// The first wall (index into `walls`) the capsule comes closer than its radius to, sampling
-/// the segment from `a` to `b`.
-pub fn first_wall_hit(capsule: &Capsule, walls: &[Aabb]) -> Option<usize> {
-    let len = (capsule.b - capsule.a).norm();
-    let steps = ((len / 0.005).ceil() as usize).clamp(1, 256);
-    for k in 0..=steps {
-        let p = capsule.a + (capsule.b - capsule.a) * (k as f64 / steps as f64);
-        if let Some(i) = walls.iter().position(|w| w.distance(&p) < capsule.radius) {
-            return Some(i);
+/// The pod around one bin, with the transform from the base frame into the bin frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PodWalls {
+    /// Base frame -> bin frame.
+    pub bin_from_base: Isometry3<f64>,
+    /// The slabs, bin frame, [`Wall::ALL`] order.
+    pub boxes: [Aabb; 5],
+}
+
+/// Axial spacing of the samples on a link, metres.
+const SAMPLE_STEP_M: f64 = 0.005;
+/// Points per ring of a cylinder's surface.
+const RING_POINTS: usize = 16;
+
+impl PodWalls {
+    /// The pod around a bin of interior `size` = (depth, width, height) placed at
+    /// `base_from_bin`, its solid parts `margin` thick.
+    pub fn new(base_from_bin: Isometry3<f64>, size: [f64; 3], margin: f64) -> Self {
+        let (d, hw, h) = (size[0], size[1] * 0.5, size[2]);
+        let m = margin;
+        let b = |min: [f64; 3], max: [f64; 3]| Aabb {
+            min: Vector3::from(min),
+            max: Vector3::from(max),
+        };
+        Self {
+            bin_from_base: base_from_bin.inverse(),
+            boxes: [
+                b([d, -hw - m, -m], [d + m, hw + m, h + m]),
+                b([0.0, -hw - m, -m], [d + m, hw + m, 0.0]),
+                b([0.0, -hw - m, h], [d + m, hw + m, h + m]),
+                b([0.0, -hw - m, -m], [d + m, -hw, h + m]),
+                b([0.0, hw, -m], [d + m, hw + m, h + m]),
+            ],
         }
     }
-    None
+
+    /// The first wall a base-frame point (moved into the bin frame) is closer than `limit` to.
+    fn wall_near(&self, p_bin: &Vector3<f64>, limit: f64) -> Option<usize> {
+        self.boxes.iter().position(|w| w.distance(p_bin) < limit)
+    }
+
+    /// The first wall the link comes closer than `clearance` to, if any.
+    pub fn first_hit(&self, link: &LinkShape, clearance: f64) -> Option<Wall> {
+        let a = self.bin_from_base * Point3::from(link.a);
+        let b = self.bin_from_base * Point3::from(link.b);
+        let (a, b) = (a.coords, b.coords);
+        let axis = b - a;
+        let len = axis.norm();
+        let steps = ((len / SAMPLE_STEP_M).ceil() as usize).clamp(1, 512);
+        let bound = link.radius + clearance;
+        // The capsule bound: no axis point within radius + clearance of a wall means clear.
+        let mut near = None;
+        for k in 0..=steps {
+            let p = a + axis * (k as f64 / steps as f64);
+            if let Some(w) = self.wall_near(&p, bound) {
+                near = Some(w);
+                break;
+            }
+        }
+        let w = near?;
+        if !link.flat_ends || len < 1e-9 {
+            return Some(Wall::ALL[w]);
+        }
+        // A cylinder: its lateral surface in rings, and its two end discs.
+        let u = axis / len;
+        let helper = if u.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let e1 = u.cross(&helper).normalize();
+        let e2 = u.cross(&e1);
+        let ring = |centre: Vector3<f64>, r: f64| {
+            (0..RING_POINTS).map(move |i| {
+                let t = i as f64 * std::f64::consts::TAU / RING_POINTS as f64;
+                centre + (e1 * t.cos() + e2 * t.sin()) * r
+            })
+        };
+        for k in 0..=steps {
+            let c = a + axis * (k as f64 / steps as f64);
+            for p in ring(c, link.radius) {
+                if let Some(w) = self.wall_near(&p, clearance) {
+                    return Some(Wall::ALL[w]);
+                }
+            }
+        }
+        for c in [a, b] {
+            if let Some(w) = self.wall_near(&c, clearance) {
+                return Some(Wall::ALL[w]);
+            }
+            for p in ring(c, link.radius * 0.5) {
+                if let Some(w) = self.wall_near(&p, clearance) {
+                    return Some(Wall::ALL[w]);
+                }
+            }
+        }
+        None
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn pod() -> PodWalls {
+        // A bin 0.15 deep, 0.22 wide, 0.22 tall, its frame equal to the base frame.
+        PodWalls::new(Isometry3::identity(), [0.15, 0.22, 0.22], 0.5)
+    }
+
+    fn cyl(a: [f64; 3], b: [f64; 3], r: f64) -> LinkShape {
+        LinkShape {
+            a: Vector3::from(a),
+            b: Vector3::from(b),
+            radius: r,
+            flat_ends: true,
+        }
+    }
+
     #[test]
-    fn capsule_inside_the_opening_is_clear_and_through_a_wall_is_not() {
-        let walls = bin_walls([0.75, 0.0, 0.3], [0.3, 0.4, 0.25], 0.01);
-        let clear = Capsule {
-            a: Vector3::new(0.4, 0.0, 0.3),
-            b: Vector3::new(0.7, 0.0, 0.3),
-            radius: 0.04,
-        };
-        assert!(!capsule_hits(&clear, &walls));
-        let floor = Capsule {
-            a: Vector3::new(0.7, 0.0, 0.3),
-            b: Vector3::new(0.7, 0.0, 0.19),
-            radius: 0.04,
-        };
-        assert!(capsule_hits(&floor, &walls));
-        let back = Capsule {
-            a: Vector3::new(0.7, 0.0, 0.3),
-            b: Vector3::new(0.95, 0.0, 0.3),
-            radius: 0.01,
-        };
-        assert!(capsule_hits(&back, &walls));
+    fn tool_through_the_opening_is_clear_and_into_a_wall_is_not() {
+        let p = pod();
+        // Along the bin axis at mid height: clear up to the back, not through it.
+        assert_eq!(
+            p.first_hit(&cyl([-0.3, 0.0, 0.11], [0.1, 0.0, 0.11], 0.0385), 0.005),
+            None
+        );
+        assert_eq!(
+            p.first_hit(&cyl([-0.3, 0.0, 0.11], [0.16, 0.0, 0.11], 0.0385), 0.005),
+            Some(Wall::Back)
+        );
+        // A 38.5 mm body 30 mm above the floor, inside the bin: hits the floor.
+        assert_eq!(
+            p.first_hit(&cyl([0.02, 0.0, 0.03], [0.1, 0.0, 0.03], 0.0385), 0.005),
+            Some(Wall::Floor)
+        );
+        // The same body in front of the pod (x < 0): clear, the pod face starts at x = 0.
+        assert_eq!(
+            p.first_hit(&cyl([-0.2, 0.0, 0.03], [-0.06, 0.0, 0.03], 0.0385), 0.005),
+            None
+        );
+        // Beside the opening, entering a neighbouring bin: the divider.
+        assert_eq!(
+            p.first_hit(&cyl([-0.2, 0.2, 0.11], [0.05, 0.2, 0.11], 0.02), 0.005),
+            Some(Wall::SidePlusY)
+        );
+    }
+
+    #[test]
+    fn flat_cylinder_end_is_not_a_capsule() {
+        let p = pod();
+        // The cup face 12 mm from the back wall: a capsule of radius 20 mm would reach it, the
+        // flat cup does not.
+        let cup = cyl([0.118, 0.0, 0.11], [0.138, 0.0, 0.11], 0.02);
+        assert_eq!(p.first_hit(&cup, 0.005), None);
+        assert_eq!(
+            p.first_hit(
+                &LinkShape {
+                    flat_ends: false,
+                    ..cup
+                },
+                0.005
+            ),
+            Some(Wall::Back)
+        );
+    }
+
+    #[test]
+    fn walls_follow_the_bin_placement() {
+        // The original cell's orientation: bin x = base -x, bin z = base -z.
+        let rot =
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::PI);
+        let base_from_bin =
+            Isometry3::from_parts(nalgebra::Translation3::new(-0.64, -0.22, 0.70), rot);
+        let p = PodWalls::new(base_from_bin, [0.15, 0.22, 0.22], 0.5);
+        // In the base frame the bin extends toward -x and its floor is at base z 0.70.
+        let inside = cyl([-0.5, -0.22, 0.59], [-0.7, -0.22, 0.59], 0.02);
+        assert_eq!(p.first_hit(&inside, 0.005), None);
+        let low = cyl([-0.5, -0.22, 0.69], [-0.7, -0.22, 0.69], 0.02);
+        assert_eq!(p.first_hit(&low, 0.005), Some(Wall::Floor));
     }
 }

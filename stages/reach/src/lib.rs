@@ -6,6 +6,7 @@
 //! branch, bin collision, jerk-limited trajectory; the first candidate that passes is the
 //! decision. [`kinematics`] holds FK and the closed-form IK, [`collision`] the capsule checks.
 
+pub mod cell;
 pub mod collision;
 pub mod kinematics;
 pub mod planner;

@@ -2,29 +2,33 @@
 //!
 //! For each candidate in rank order ([`ReachPlanner::plan`]):
 //! 1. the candidate must be finite with a unit approach (else `unreachable`);
-//! 2. camera -> base: `T_base_camera = FK(q at exposure) * T_flange_camera`;
-//! 3. grasp pose: TCP at p with its z axis along v; the free rotation about v starts from the
-//!    current flange x axis (least wrist-3 motion) and tries 60 deg steps around it;
-//! 4. IK at the pre-grasp `p - d v`, each solution wrapped into the joint limits, the one
-//!    closest to the current joints kept (`unreachable`, `joint_limit`);
-//! 5. the straight approach to the grasp, sampled: IK at each point, continuing on the branch
-//!    of the previous sample; a jump or |sin q5|, |sin q3| below 0.05 is `singular`;
-//! 6. tool body, cup and wrist capsules against the bin walls at every sample (`collision`);
-//! 7. a jerk-limited trajectory (ruckig, one direct calculation) from the current joint state
-//!    to the pre-grasp, sampled against the position limits ruckig does not enforce
+//! 2. camera -> base: the camera's pose at exposure (fixed, or FK(q) * hand-eye on the wrist);
+//! 3. grasp pose: TCP (the cup's face) at p with its z axis along v; the free rotation about v
+//!    starts from the current flange x axis (least wrist-3 motion) and tries 60 deg steps;
+//! 4. the motion, as the original DYNAMO-GRASP executes it: a joint-space move from the
+//!    current state to the *entry* (on the bin axis through the pre-grasp, the cup
+//!    `entry_margin_m` in front of the opening, tool along the bin axis), a straight Cartesian
+//!    move to the
+//!    *pre-grasp* `p - d v` (position interpolated, orientation turned to v), then the straight
+//!    push along v to p. IK at the entry keeps the solution closest to the current joints,
+//!    wrapped into the limits (`unreachable`, `joint_limit`); every later sample continues on
+//!    the previous sample's branch, and a jump or |sin q5|, |sin q3| below 0.05 is `singular`;
+//! 5. every sample of both straight moves, and of the joint-space trajectory, keeps the arm's
+//!    and the tool's links clear of the pod ([`crate::collision`]; `collision`, with the link
+//!    and wall reported);
+//! 6. a jerk-limited trajectory (ruckig, one direct calculation) from the current joint state
+//!    to the entry, sampled against the position limits ruckig does not enforce
 //!    (`trajectory_error`).
 //!
 //! Allocation: the planner itself allocates nothing per frame; ruckig allocates inside each
 //! `calculate` (its dynamic-DoF vectors) and `at_time` returns Vecs, measured in
 //! `dynamo bench reach`.
 
-use crate::collision::{bin_walls, first_wall_hit, Aabb, Capsule, Wall};
-use crate::kinematics::{
-    closest_within_limits, pose_from_xyz_rotvec, IkFailure, Joints, UrKinematics,
-};
+use crate::collision::{LinkShape, PodWalls, Wall};
+use crate::kinematics::{closest_within_limits, IkFailure, Joints, UrKinematics};
 use dynamo_pipeline::frames::{DecisionStatus, GraspCandidate, GraspDecision};
-use dynamo_rt_config::Config;
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use dynamo_rt_config::{CameraConfig, Config, ToolConfig};
+use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// Smallest |sin q5| and |sin q3| along the approach (about 2.9 deg from the singularity).
 pub const MIN_SINGULAR_SIN: f64 = 0.05;
@@ -32,14 +36,11 @@ pub const MIN_SINGULAR_SIN: f64 = 0.05;
 pub const MAX_APPROACH_STEP_RAD: f64 = 0.3;
 /// Rotations about the approach tried, in order (degrees from the least-motion roll).
 const ROLL_STEPS_DEG: [f64; 6] = [0.0, 60.0, -60.0, 120.0, -120.0, 180.0];
-/// Length of the suction cup at the tool tip, metres (the cup may touch the object).
-const CUP_LENGTH_M: f64 = 0.03;
-/// Radius of the cup capsule, metres.
-const CUP_RADIUS_M: f64 = 0.022;
-/// Radius of the wrist capsule, metres.
-const WRIST_RADIUS_M: f64 = 0.045;
-/// Trajectory samples checked against the position limits.
+/// Trajectory samples checked against the position limits and the pod.
 const TRAJECTORY_CHECKS: usize = 64;
+/// The cup's face may touch the object: the cup is checked up to this short of its face,
+/// metres.
+const CUP_FACE_ALLOWANCE_M: f64 = 0.002;
 
 /// One trajectory sample: time (s), positions, velocities, accelerations.
 pub type TrajectorySample = (f64, Vec<f64>, Vec<f64>, Vec<f64>);
@@ -71,35 +72,92 @@ impl ArmState {
 pub struct ReachPlan {
     /// TCP pose at the grasp, base frame.
     pub tcp_pose: Isometry3<f64>,
+    /// Joints at the entry (the joint-space trajectory's target).
+    pub entry: Joints,
     /// Joints at the pre-grasp.
     pub pregrasp: Joints,
     /// Joints at the grasp.
     pub grasp: Joints,
-    /// Trajectory duration to the pre-grasp, s.
+    /// Trajectory duration to the entry, s.
     pub duration_s: f64,
 }
 
-/// The arm and tool links checked against the bin.
+/// The arm and tool links checked against the pod, from the tool tip to the shoulder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum ArmLink {
-    /// Wrist 2 to the flange.
-    Wrist,
-    /// The tool body from the flange to the cup.
-    ToolBody,
-    /// The suction cup.
+    /// The suction cup (flat cylinder).
     Cup,
+    /// The rod between body and cup (flat cylinder).
+    ToolRod,
+    /// The EPick body (flat cylinder).
+    ToolBody,
+    /// The wrist 3 housing, wrist 3 axis to the flange (capsule).
+    Wrist3,
+    /// The wrist 2 housing (capsule).
+    Wrist2,
+    /// The wrist 1 housing (capsule).
+    Wrist1,
+    /// The forearm (capsule).
+    Forearm,
+    /// The upper arm (capsule).
+    UpperArm,
 }
 
 impl ArmLink {
     /// Every link, in check order.
-    pub const ALL: [ArmLink; 3] = [ArmLink::Wrist, ArmLink::ToolBody, ArmLink::Cup];
+    pub const ALL: [ArmLink; 8] = [
+        ArmLink::Cup,
+        ArmLink::ToolRod,
+        ArmLink::ToolBody,
+        ArmLink::Wrist3,
+        ArmLink::Wrist2,
+        ArmLink::Wrist1,
+        ArmLink::Forearm,
+        ArmLink::UpperArm,
+    ];
 
     /// Snake-case name for tables and manifests.
     pub fn name(self) -> &'static str {
         match self {
-            ArmLink::Wrist => "wrist",
-            ArmLink::ToolBody => "tool_body",
             ArmLink::Cup => "cup",
+            ArmLink::ToolRod => "tool_rod",
+            ArmLink::ToolBody => "tool_body",
+            ArmLink::Wrist3 => "wrist_3",
+            ArmLink::Wrist2 => "wrist_2",
+            ArmLink::Wrist1 => "wrist_1",
+            ArmLink::Forearm => "forearm",
+            ArmLink::UpperArm => "upper_arm",
+        }
+    }
+}
+
+/// Where the arm's link shapes are at one joint state, [`ArmLink::ALL`] order (base frame).
+pub type LinkShapes = [LinkShape; 8];
+
+/// Where in the motion a candidate failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ReachPhase {
+    /// The grasp pose itself (invalid candidate, no tool orientation).
+    Grasp,
+    /// IK or clearance at the entry pose.
+    Entry,
+    /// The Cartesian move from the entry to the pre-grasp.
+    EntryPath,
+    /// The straight push from the pre-grasp to the grasp.
+    Approach,
+    /// The joint-space trajectory from the current state to the entry.
+    Trajectory,
+}
+
+impl ReachPhase {
+    /// Snake-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ReachPhase::Grasp => "grasp",
+            ReachPhase::Entry => "entry",
+            ReachPhase::EntryPath => "entry_path",
+            ReachPhase::Approach => "approach",
+            ReachPhase::Trajectory => "trajectory",
         }
     }
 }
@@ -119,7 +177,7 @@ pub struct ReachCounts {
     /// Count per [`DecisionStatus`] code.
     pub by_status: [u64; 8],
     /// Collision refusals per link and wall (`[ArmLink as usize][Wall as usize]`).
-    pub contacts: [[u64; 5]; 3],
+    pub contacts: [[u64; 5]; 8],
 }
 
 /// Planner state, preallocated at start-up.
@@ -130,16 +188,24 @@ pub struct ReachPlanner {
     v_max: Joints,
     a_max: Joints,
     j_max: Joints,
-    flange_camera: Isometry3<f64>,
+    camera: CameraConfig,
     flange_tcp: Isometry3<f64>,
+    tool: ToolConfig,
     pregrasp_m: f64,
+    entry_margin_m: f64,
+    bin_from_base: Isometry3<f64>,
+    bin_axis: Vector3<f64>,
     approach_samples: usize,
-    tool_radius_m: f64,
-    walls: [Aabb; 5],
+    clearance_m: f64,
+    cup_clearance_m: f64,
+    link_radii: [f64; 5],
+    pod: PodWalls,
     ruckig: ruckig::Ruckig,
     input: ruckig::InputParameter,
     trajectory: ruckig::Trajectory,
     last_contact: Option<Contact>,
+    last_phase: ReachPhase,
+    last_joints: Option<Joints>,
     /// Counts of every candidate outcome so far.
     pub counts: ReachCounts,
 }
@@ -173,19 +239,28 @@ impl ReachPlanner {
             v_max,
             a_max: cfg.robot.max_acceleration_rad_s2,
             j_max: cfg.robot.max_jerk_rad_s3,
-            flange_camera: pose_from_xyz_rotvec(
-                cfg.camera.flange_camera_xyz_m,
-                cfg.camera.flange_camera_rotvec_rad,
-            ),
-            flange_tcp: pose_from_xyz_rotvec(r.flange_tcp_xyz_m, [0.0; 3]),
+            camera: cfg.camera.clone(),
+            flange_tcp: Isometry3::translation(0.0, 0.0, cfg.tool.tcp_m()),
+            tool: cfg.tool.clone(),
             pregrasp_m: r.pregrasp_distance_m,
+            entry_margin_m: r.entry_margin_m,
+            bin_from_base: crate::cell::bin_pose(cfg).inverse(),
+            bin_axis: crate::cell::bin_axis(cfg),
             approach_samples: r.approach_samples,
-            tool_radius_m: r.tool_radius_m,
-            walls: bin_walls(r.bin_center_m, r.bin_size_m, r.bin_wall_m),
+            clearance_m: r.clearance_m,
+            cup_clearance_m: r.cup_clearance_m,
+            link_radii: cfg.robot.model.link_radii_m(),
+            pod: PodWalls::new(
+                crate::cell::bin_pose(cfg),
+                cfg.cell.bin_size_m,
+                cfg.cell.pod_margin_m,
+            ),
             ruckig: ruckig::Ruckig::new_direct_and_offline(6),
             input,
             trajectory: ruckig::Trajectory::new_direct(6),
             last_contact: None,
+            last_phase: ReachPhase::Grasp,
+            last_joints: None,
             counts: ReachCounts::default(),
         }
     }
@@ -202,7 +277,17 @@ impl ReachPlanner {
 
     /// Camera pose in the base frame for a joint state.
     pub fn camera_pose(&self, q: &Joints) -> Isometry3<f64> {
-        self.kin.fk(q) * self.flange_camera
+        crate::cell::camera_pose(&self.camera, &self.kin, q)
+    }
+
+    /// The pod model the links are checked against.
+    pub fn pod(&self) -> &PodWalls {
+        &self.pod
+    }
+
+    /// Flange -> TCP.
+    pub fn flange_tcp(&self) -> &Isometry3<f64> {
+        &self.flange_tcp
     }
 
     /// Decide for one frame: write the decision for the first feasible candidate, or the
@@ -234,6 +319,7 @@ impl ReachPlanner {
                     out.candidate = *c;
                     out.tcp_position_m = [t.x, t.y, t.z];
                     out.tcp_orientation_wxyz = [q.w, q.i, q.j, q.k];
+                    out.entry_joints_rad = plan.entry;
                     out.pregrasp_joints_rad = plan.pregrasp;
                     out.grasp_joints_rad = plan.grasp;
                     out.trajectory_duration_s = plan.duration_s;
@@ -258,6 +344,17 @@ impl ReachPlanner {
         self.last_contact
     }
 
+    /// The last joint state [`Self::try_candidate`] checked against the pod: where it stopped
+    /// for a refusal, the grasp for a plan (tools draw it).
+    pub fn last_joints(&self) -> Option<Joints> {
+        self.last_joints
+    }
+
+    /// The phase of the motion in which the last [`Self::try_candidate`] refusal happened.
+    pub fn last_phase(&self) -> ReachPhase {
+        self.last_phase
+    }
+
     /// All checks for one candidate.
     pub fn try_candidate(
         &mut self,
@@ -266,6 +363,8 @@ impl ReachPlanner {
         state: &ArmState,
     ) -> Result<ReachPlan, DecisionStatus> {
         self.last_contact = None;
+        self.last_phase = ReachPhase::Grasp;
+        self.last_joints = None;
         if !c.is_valid()
             || !state
                 .q
@@ -310,8 +409,9 @@ impl ReachPlanner {
                 Matrix3::from_columns(&[x, y, v]),
             ));
             let tcp = Isometry3::from_parts(Translation3::from(p.coords), rot);
-            // The reported failure is the last roll's; so is the contact.
+            // The reported failure is the last roll's; so are the contact and the phase.
             self.last_contact = None;
+            self.last_phase = ReachPhase::Grasp;
             match self.check_pose(&tcp, &v, state) {
                 Ok(plan) => return Ok(plan),
                 Err(s) => failure = s,
@@ -339,63 +439,84 @@ impl ReachPlanner {
         best.map(|(_, q)| q).ok_or(DecisionStatus::JointLimit)
     }
 
-    fn collides(&self, q: &Joints) -> Option<Contact> {
+    /// The link shapes at joint state `q` (base frame), [`ArmLink::ALL`] order.
+    pub fn link_shapes(&self, q: &Joints) -> LinkShapes {
         let frames = self.kin.fk_frames(q);
-        let pos = |m: &nalgebra::Matrix4<f64>| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
-        let flange = pos(&frames[5]);
-        let wrist = pos(&frames[3]);
-        let z = Vector3::new(frames[5][(0, 2)], frames[5][(1, 2)], frames[5][(2, 2)]);
-        let tip = flange + z * self.flange_tcp.translation.vector.z;
-        let body_end = tip - z * CUP_LENGTH_M;
-        let capsules = [
-            Capsule {
-                a: wrist,
-                b: flange,
-                radius: WRIST_RADIUS_M,
-            },
-            Capsule {
-                a: flange,
-                b: body_end,
-                radius: self.tool_radius_m,
-            },
-            Capsule {
-                a: body_end,
-                b: tip - z * 0.002,
-                radius: CUP_RADIUS_M,
-            },
-        ];
-        capsules.iter().zip(ArmLink::ALL).find_map(|(c, link)| {
-            first_wall_hit(c, &self.walls).map(|w| Contact {
-                link,
-                wall: Wall::ALL[w],
-            })
+        let pos = |m: &Matrix4<f64>| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+        let axis = |m: &Matrix4<f64>| Vector3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]);
+        let o: [Vector3<f64>; 6] = std::array::from_fn(|i| pos(&frames[i]));
+        let flange = o[5];
+        let z = axis(&frames[5]);
+        let tool = |from: f64, to: f64, radius: f64| LinkShape {
+            a: flange + z * from,
+            b: flange + z * to,
+            radius,
+            flat_ends: true,
+        };
+        let capsule = |a: Vector3<f64>, b: Vector3<f64>, radius: f64| LinkShape {
+            a,
+            b,
+            radius,
+            flat_ends: false,
+        };
+        let t = &self.tool;
+        // Joint 2 and 3 axes are parallel (frame 1 z); the upper arm's tube runs 0.176 m and
+        // the forearm's 0.04 m along them from the DH line (UR16e URDF link origins).
+        let (z1, z3) = (axis(&frames[0]), axis(&frames[2]));
+        let [r_upper, r_fore, r_w1, r_w2, r_w3] = self.link_radii;
+        [
+            tool(
+                t.cup_from_m,
+                t.cup_to_m - CUP_FACE_ALLOWANCE_M,
+                t.cup_radius_m,
+            ),
+            tool(t.rod_from_m, t.rod_to_m, t.rod_radius_m),
+            tool(t.body_from_m, t.body_to_m, t.body_radius_m),
+            capsule(o[4], flange, r_w3),
+            capsule(o[3], o[4], r_w2),
+            capsule(o[2] + z3 * 0.04, o[3], r_w1),
+            capsule(o[1] + z1 * 0.04, o[2] + z3 * 0.04, r_fore),
+            capsule(o[0] + z1 * 0.176, o[1] + z1 * 0.176, r_upper),
+        ]
+    }
+
+    /// The first link (tool tip first) closer than the clearance to the pod, and the wall.
+    pub fn collides(&self, q: &Joints) -> Option<Contact> {
+        let shapes = self.link_shapes(q);
+        shapes.iter().zip(ArmLink::ALL).find_map(|(s, link)| {
+            let clearance = if link == ArmLink::Cup {
+                self.cup_clearance_m
+            } else {
+                self.clearance_m
+            };
+            self.pod
+                .first_hit(s, clearance)
+                .map(|wall| Contact { link, wall })
         })
     }
 
-    fn check_pose(
-        &mut self,
-        tcp: &Isometry3<f64>,
-        v: &Vector3<f64>,
-        state: &ArmState,
-    ) -> Result<ReachPlan, DecisionStatus> {
-        let pre_tcp = Isometry3::from_parts(
-            Translation3::from(tcp.translation.vector - v * self.pregrasp_m),
-            tcp.rotation,
-        );
-        let pregrasp = self.solve_near(&pre_tcp, &state.q)?;
-        if let Some(c) = self.collides(&pregrasp) {
-            self.last_contact = Some(c);
-            return Err(DecisionStatus::Collision);
+    fn contact_at(&mut self, q: &Joints) -> Result<(), DecisionStatus> {
+        self.last_joints = Some(*q);
+        match self.collides(q) {
+            Some(c) => {
+                self.last_contact = Some(c);
+                Err(DecisionStatus::Collision)
+            }
+            None => Ok(()),
         }
-        let mut prev = pregrasp;
-        let n = self.approach_samples;
+    }
+
+    /// Follow a Cartesian path sampled at `n` points after `start` (`pose_at(s)`, s in
+    /// (0, 1]), continuing on the IK branch of the previous sample; returns the last joints.
+    fn follow(
+        &mut self,
+        start: Joints,
+        n: usize,
+        pose_at: impl Fn(f64) -> Isometry3<f64>,
+    ) -> Result<Joints, DecisionStatus> {
+        let mut prev = start;
         for k in 1..=n {
-            let s = k as f64 / n as f64;
-            let pose = Isometry3::from_parts(
-                Translation3::from(tcp.translation.vector - v * (self.pregrasp_m * (1.0 - s))),
-                tcp.rotation,
-            );
-            let q = self.solve_near(&pose, &prev)?;
+            let q = self.solve_near(&pose_at(k as f64 / n as f64), &prev)?;
             let step = q
                 .iter()
                 .zip(&prev)
@@ -407,17 +528,63 @@ impl ReachPlanner {
             {
                 return Err(DecisionStatus::Singular);
             }
-            if let Some(c) = self.collides(&q) {
-                self.last_contact = Some(c);
-                return Err(DecisionStatus::Collision);
-            }
+            self.contact_at(&q)?;
             prev = q;
         }
-        let duration_s = self.trajectory_to(state, &pregrasp)?;
+        Ok(prev)
+    }
+
+    fn check_pose(
+        &mut self,
+        tcp: &Isometry3<f64>,
+        v: &Vector3<f64>,
+        state: &ArmState,
+    ) -> Result<ReachPlan, DecisionStatus> {
+        let pre_t = tcp.translation.vector - v * self.pregrasp_m;
+        // The entry: back out along the bin axis until the cup is the margin in front of the
+        // opening (bin x = -margin), the tool turned onto the axis (least rotation).
+        let depth = (self.bin_from_base * nalgebra::Point3::from(pre_t)).x;
+        let back = (depth + self.entry_margin_m).max(0.0);
+        let entry_t = pre_t - self.bin_axis * back;
+        let entry_rot = if back > 0.0 {
+            UnitQuaternion::rotation_between(v, &self.bin_axis)
+                .ok_or(DecisionStatus::Unreachable)?
+                * tcp.rotation
+        } else {
+            tcp.rotation
+        };
+        let entry = Isometry3::from_parts(Translation3::from(entry_t), entry_rot);
+        self.last_phase = ReachPhase::Entry;
+        let q_entry = self.solve_near(&entry, &state.q)?;
+        self.contact_at(&q_entry)?;
+        self.last_phase = ReachPhase::EntryPath;
+        let n = self.approach_samples;
+        let pregrasp = if back > 0.0 {
+            self.follow(q_entry, n, |s| {
+                Isometry3::from_parts(
+                    Translation3::from(entry_t.lerp(&pre_t, s)),
+                    entry_rot.slerp(&tcp.rotation, s),
+                )
+            })?
+        } else {
+            q_entry
+        };
+        let standoff = self.pregrasp_m;
+        self.last_phase = ReachPhase::Approach;
+        let grasp = self.follow(pregrasp, n, |s| {
+            Isometry3::from_parts(
+                Translation3::from(tcp.translation.vector - v * (standoff * (1.0 - s))),
+                tcp.rotation,
+            )
+        })?;
+        self.last_phase = ReachPhase::Trajectory;
+        let duration_s = self.trajectory_to(state, &q_entry)?;
+        self.last_joints = Some(grasp);
         Ok(ReachPlan {
             tcp_pose: *tcp,
+            entry: q_entry,
             pregrasp,
-            grasp: prev,
+            grasp,
             duration_s,
         })
     }
@@ -465,6 +632,8 @@ impl ReachPlanner {
             if outside {
                 return Err(DecisionStatus::TrajectoryError);
             }
+            let q: Joints = [q[0], q[1], q[2], q[3], q[4], q[5]];
+            self.contact_at(&q)?;
         }
         Ok(duration)
     }

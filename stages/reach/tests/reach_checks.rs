@@ -1,9 +1,12 @@
-//! The reach decision on the default cell: a reachable grasp yields joints and a trajectory
-//! whose every sample respects the limits; bad candidates yield a status, never a panic.
+//! The reach decision on the default cell (the original DYNAMO-GRASP pod bin): a reachable
+//! grasp yields joints and a trajectory whose every sample respects the limits; the tool's
+//! geometry decides what is refused and reports the link and wall; bad candidates yield a
+//! status, never a panic.
 
 use dynamo_pipeline::frames::{DecisionStatus, GraspCandidate, GraspDecision};
+use dynamo_reach::collision::Wall;
 use dynamo_reach::kinematics::matrix_to_isometry;
-use dynamo_reach::planner::{ArmState, ReachPlanner};
+use dynamo_reach::planner::{ArmLink, ArmState, ReachPlanner};
 use dynamo_rt_config::Config;
 use nalgebra::{Point3, Vector3};
 
@@ -23,6 +26,18 @@ fn candidate(planner: &ReachPlanner, cfg: &Config, p: [f64; 3], v: [f64; 3]) -> 
     }
 }
 
+/// A bin-frame point (x into the bin, z up from the floor) in the base frame.
+fn in_bin(cfg: &Config, p: [f64; 3]) -> [f64; 3] {
+    let q = dynamo_reach::cell::bin_pose(cfg) * Point3::from(Vector3::from(p));
+    [q.x, q.y, q.z]
+}
+
+/// A bin-frame direction in the base frame.
+fn dir_in_bin(cfg: &Config, v: [f64; 3]) -> [f64; 3] {
+    let q = dynamo_reach::cell::bin_pose(cfg).rotation * Vector3::from(v);
+    [q.x, q.y, q.z]
+}
+
 fn plan(planner: &mut ReachPlanner, cfg: &Config, c: GraspCandidate) -> GraspDecision {
     let mut d = GraspDecision::default();
     let state = ArmState::at_rest(cfg.robot.home_pose_rad);
@@ -34,10 +49,10 @@ fn plan(planner: &mut ReachPlanner, cfg: &Config, c: GraspCandidate) -> GraspDec
 fn reachable_grasp_has_joints_and_a_limit_respecting_trajectory() {
     let cfg = Config::default();
     let mut planner = ReachPlanner::new(&cfg);
-    let b = cfg.reach.bin_center_m;
-    // An object face 5 cm in front of the bin's back wall, at mid height, pushed along +x.
-    let p = [b[0] + 0.05, b[1], b[2] - 0.03];
-    let c = candidate(&planner, &cfg, p, [1.0, 0.0, 0.0]);
+    // An object face 5 cm in front of the bin's back wall, 8 cm up, pushed along the bin axis.
+    let p = in_bin(&cfg, [0.10, 0.0, 0.08]);
+    let v = dir_in_bin(&cfg, [1.0, 0.0, 0.0]);
+    let c = candidate(&planner, &cfg, p, v);
     let d = plan(&mut planner, &cfg, c);
     assert_eq!(
         d.status,
@@ -49,11 +64,11 @@ fn reachable_grasp_has_joints_and_a_limit_respecting_trajectory() {
     // The grasp joints put the TCP on p with its z axis along v.
     let kin = planner.kinematics();
     let flange = matrix_to_isometry(&kin.fk_matrix(&d.grasp_joints_rad));
-    let tcp = flange * nalgebra::Translation3::from(Vector3::from(cfg.reach.flange_tcp_xyz_m));
+    let tcp = flange * planner.flange_tcp();
     let err = (tcp.translation.vector - Vector3::from(p)).norm();
     assert!(err < 1e-3, "TCP {} m from p", err);
     let z = tcp.rotation * Vector3::z();
-    assert!((z - Vector3::x()).norm() < 1e-6, "approach axis {z}");
+    assert!((z - Vector3::from(v)).norm() < 1e-6, "approach axis {z}");
     // Replay with ruckig's own sampling every 2 ms (one UR control cycle).
     let (q_min, q_max) = planner.limits();
     let (v_max, a_max, _) = planner.dynamic_limits();
@@ -80,7 +95,7 @@ fn reachable_grasp_has_joints_and_a_limit_respecting_trajectory() {
     }
     let (_, q_end, dq_end, _) = samples.last().unwrap();
     for j in 0..6 {
-        assert!((q_end[j] - d.pregrasp_joints_rad[j]).abs() < 1e-6);
+        assert!((q_end[j] - d.entry_joints_rad[j]).abs() < 1e-6);
         assert!(dq_end[j].abs() < 1e-6);
     }
 }
@@ -89,12 +104,11 @@ fn reachable_grasp_has_joints_and_a_limit_respecting_trajectory() {
 fn bad_candidates_give_a_status_not_a_panic() {
     let cfg = Config::default();
     let mut planner = ReachPlanner::new(&cfg);
-    let b = cfg.reach.bin_center_m;
     let ok = candidate(
         &planner,
         &cfg,
-        [b[0] + 0.05, b[1], b[2] - 0.03],
-        [1.0, 0.0, 0.0],
+        in_bin(&cfg, [0.10, 0.0, 0.08]),
+        dir_in_bin(&cfg, [1.0, 0.0, 0.0]),
     );
     let mut nan = ok;
     nan.approach = [f32::NAN, 0.0, 1.0];
@@ -124,7 +138,12 @@ fn bad_candidates_give_a_status_not_a_panic() {
         DecisionStatus::Unreachable as u32
     );
     // Through the bin's side wall: approach from +y outside the bin.
-    let wall = candidate(&planner, &cfg, [b[0], b[1] + 0.19, b[2]], [0.0, -1.0, 0.0]);
+    let wall = candidate(
+        &planner,
+        &cfg,
+        in_bin(&cfg, [0.07, 0.19, 0.1]),
+        dir_in_bin(&cfg, [0.0, -1.0, 0.0]),
+    );
     let s = plan(&mut planner, &cfg, wall).status;
     assert_ne!(
         s,
@@ -140,6 +159,31 @@ fn bad_candidates_give_a_status_not_a_panic() {
         &mut d,
     );
     assert_eq!(d.status, DecisionStatus::NoCandidate as u32);
+}
+
+#[test]
+fn the_epick_body_decides_how_low_the_cup_may_go() {
+    let cfg = Config::default();
+    let mut planner = ReachPlanner::new(&cfg);
+    let state = ArmState::at_rest(cfg.robot.home_pose_rad);
+    let cam = planner.camera_pose(&cfg.camera.observation_pose_rad);
+    let v = dir_in_bin(&cfg, [1.0, 0.0, 0.0]);
+    // Near the opening the fat body stays outside the pod: a point 25 mm above the floor,
+    // 3 cm in, is reachable (the slim rod and the cup are inside, 20 mm cup radius clear).
+    let near = candidate(&planner, &cfg, in_bin(&cfg, [0.03, 0.0, 0.025]), v);
+    assert!(planner.try_candidate(&near, &cam, &state).is_ok());
+    // 12 cm in, the body (radius 38.5 mm, from 73 mm behind the cup face) is inside the bin
+    // and 25 mm is too low for it: the floor, reported as the body's.
+    let deep = candidate(&planner, &cfg, in_bin(&cfg, [0.12, 0.0, 0.025]), v);
+    assert_eq!(
+        planner.try_candidate(&deep, &cam, &state).unwrap_err(),
+        DecisionStatus::Collision
+    );
+    let c = planner.last_contact().expect("a contact is reported");
+    assert_eq!((c.link, c.wall), (ArmLink::ToolBody, Wall::Floor));
+    // 5 cm up the body clears the floor at that depth too.
+    let higher = candidate(&planner, &cfg, in_bin(&cfg, [0.12, 0.0, 0.05]), v);
+    assert!(planner.try_candidate(&higher, &cam, &state).is_ok());
 }
 
 #[test]

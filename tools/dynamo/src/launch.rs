@@ -81,8 +81,8 @@ pub fn run_one_stage(
             }
         },
         StageId::Crop => run_stage(transport, &s, stop, ready, |_| Ok(CropStage::new(cfg.crop.clone()))),
-        StageId::Infer => run_stage(transport, &s, stop, ready, |_| InferStage::new(&cfg.infer)),
-        StageId::Cluster => run_stage(transport, &s, stop, ready, |env| ClusterStage::new(env, &cfg.cluster, &cfg.infer)),
+        StageId::Infer => run_stage(transport, &s, stop, ready, |_| InferStage::new(&cfg.infer, &cfg.tool)),
+        StageId::Cluster => run_stage(transport, &s, stop, ready, |env| ClusterStage::new(env, &cfg.cluster, &cfg.infer, &cfg.tool)),
         StageId::Reach => run_stage(transport, &s, stop, ready, |env| ReachStage::new(env, cfg)),
     };
     outcome.map_err(|e| anyhow!("stage {}: {e}", id.name()))

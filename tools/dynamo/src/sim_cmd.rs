@@ -128,13 +128,18 @@ pub struct EvalArgs {
     /// First held-out seed (scene i: seed + i).
     #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
     seed: u64,
+    /// Which candidates the attempts execute: `decision` (each attempt executes the method's
+    /// best reachable candidate, as the pipeline would) or `ranked` (attempt k executes the
+    /// k-th reachable candidate).
+    #[arg(long, default_value = "decision")]
+    protocol: String,
     /// ONNX model for the `model` method (default: infer.model_path).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Training datasets whose seed ranges must not overlap the evaluation's.
     #[arg(long = "train-dataset")]
     train_datasets: Vec<PathBuf>,
-    /// Directory for eval.md, eval.csv, eval-scenes.csv, eval.png.
+    /// Directory for eval.md, eval.csv, eval-scenes.csv, eval-attempts.jsonl, eval.png.
     #[arg(long, default_value = "eval-out")]
     out: PathBuf,
     #[command(flatten)]
@@ -455,6 +460,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         seed: a.seed,
         methods,
         jobs: a.run.jobs.unwrap_or_else(default_jobs).max(1),
+        protocol: eval::Protocol::parse(&a.protocol).map_err(anyhow::Error::msg)?,
     };
     let progress = Progress::new(a.scenes, "scenes", a.run.quiet);
     let t0 = Instant::now();
@@ -473,6 +479,10 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         &a.out.join("eval-scenes.csv"),
         &eval::scenes_csv(&plan, &scenes),
     )?;
+    write(
+        &a.out.join("eval-attempts.jsonl"),
+        &eval::attempts_jsonl(&plan, &scenes),
+    )?;
     let bars: Vec<(String, f64, f64)> = rows
         .iter()
         .map(|r| (r.name.to_string(), r.success_rate, r.std_across_scenes))
@@ -485,7 +495,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     .map_err(anyhow::Error::msg)?;
     print!("{md}");
     println!(
-        "\n{:.1} s; wrote eval.md, eval.csv, eval-scenes.csv, eval.png in {}",
+        "\n{:.1} s; wrote eval.md, eval.csv, eval-scenes.csv, eval-attempts.jsonl, eval.png in {}",
         t0.elapsed().as_secs_f64(),
         a.out.display()
     );

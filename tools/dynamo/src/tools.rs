@@ -663,7 +663,7 @@ pub fn score(a: ScoreArgs) -> Result<ExitCode> {
     };
     let f = load_frame(&a.dir, &a.meta)?;
     let t = crop_recorded(&f, &cfg.crop)?;
-    let mut scorer = Scorer::new(&cfg.infer)?;
+    let mut scorer = Scorer::new(&cfg.infer, &cfg.tool)?;
     let mut maps = boxed_zeroed::<AffordanceMaps>();
     scorer
         .score(&t, &mut maps)

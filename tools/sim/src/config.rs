@@ -1,7 +1,9 @@
 //! Every simulator parameter in one documented place (`[sim]` tables in TOML).
 //!
-//! Defaults follow the thesis (chapter 3.5) and the original simulator where they state a
-//! number; where they do not, the value is ours and the comment says why it was chosen.
+//! Defaults follow the original DYNAMO-GRASP simulator's code and the thesis (chapter 3.5-3.6)
+//! where they state a number; where they do not, the value is ours and the comment says why.
+//! The tool's geometry is the pipeline's `[tool]` and the push starts at the reach stage's
+//! pre-grasp (`reach.pregrasp_distance_m`), so labels and decisions share one cell model.
 //! `dynamo sim config` prints the effective values.
 
 use serde::{Deserialize, Serialize};
@@ -14,13 +16,23 @@ pub struct SimConfig {
     pub step_s: f32,
     /// Solver iterations per step (rapier's default is 4; stacks of three settle with 8).
     pub solver_iterations: usize,
-    /// Longest settling, seconds; a scene still moving after this is rejected.
+    /// Spawn region of the objects' centres in the bin frame, metres: depth from the opening
+    /// (the original: base_link x 0.67..0.70, 45..75 mm before the back plane) ...
+    pub spawn_x_m: [f32; 2],
+    /// ... across (the original: +-5 cm about the bin's middle) ...
+    pub spawn_y_m: [f32; 2],
+    /// ... and the lowest height above the floor (the original: world z 1.3 m, 35 mm up).
+    /// Ours are raised until they overlap nothing, then dropped.
+    pub spawn_z_m: f32,
+    /// Longest settling, seconds (the original's cool-down: 150 frames at 60 Hz); a scene
+    /// still moving after this is redrawn.
     pub settle_max_s: f32,
-    /// Objects are dropped from this height above their placed pose, metres.
-    pub drop_height_m: f32,
-    /// A scene whose object moved more than this while settling is rejected (it fell over
-    /// or slid off its support: the generator's placement was not a stable one), metres.
-    pub settle_max_shift_m: f32,
+    /// Re-spawn check: the settled poses are placed again at rest and simulated this long ...
+    pub stability_check_s: f32,
+    /// ... and the objects may drift at most this much in total, metres (the original: 5.5 mm).
+    pub stability_max_shift_m: f32,
+    /// Every object must show at least this many pixels (the original: 1000 at fx = 914).
+    pub min_visible_px: usize,
     /// At rest: every object slower than this, metres per second ...
     pub rest_speed_m_s: f32,
     /// ... and turning slower than this, radians per second.
@@ -29,33 +41,35 @@ pub struct SimConfig {
     /// motion is judged during a grasp.
     pub rest_steps: usize,
     /// During a grasp the target "moves" when it travelled more than this over the last
-    /// `rest_steps` steps, metres (the original's test was 0.3 mm per step); contact jitter
-    /// under a rising force stays below it.
+    /// `rest_steps` steps, metres (40 mm/s; the original ramps below 1 mm per 60 Hz frame).
     pub move_threshold_m: f32,
     /// ... or turned more than this over the window, degrees.
     pub move_threshold_deg: f32,
-    /// Constant push while the target moves, newtons (thesis: f_c). 3 N tips a 120 mm
-    /// cylinder pushed near its top and slides a box, but does not tip one pushed low.
-    pub push_force_n: f32,
+    /// Commanded cup speed along the approach, m/s (the original's DEFAULT_EE_VEL).
+    pub approach_speed_m_s: f32,
+    /// While the target moves, the cup pushes with `gain * (speed - target speed)`, newtons
+    /// per (m/s): the original's velocity-controlled push, a force just large enough to keep
+    /// the object moving at about the commanded speed (never above gain * speed, 3 N).
+    pub push_gain_n_s_per_m: f32,
     /// Force ramp once the target is supported, newtons per second.
     pub ramp_n_per_s: f32,
+    /// The ramp stops here, newtons (above the 22 N the poorest seal needs; the original's
+    /// controller clips its effort too).
+    pub max_force_n: f32,
+    /// The cup's lip gives way by this much against a bin wall before the contact counts as
+    /// a collision in the approach sweep, metres (the rigid parts get no allowance).
+    pub cup_wall_allowance_m: f32,
     /// Largest execution time from first contact, seconds (timeout = failure).
     pub horizon_s: f32,
-    /// Tilt of the target's initially vertical axis that counts as toppled, degrees.
-    pub topple_deg: f32,
-    /// Where the approach starts: this far before the grasp point along v, metres.
-    pub approach_start_m: f32,
-    /// Cup radius for the approach sweep and the rim, metres (EPick 40 mm cup).
-    pub cup_radius_m: f32,
-    /// Cup height, metres (normalises S_deform).
-    pub cup_height_m: f32,
-    /// Tool (cup + shaft) length swept along the approach for collisions, metres.
-    pub tool_length_m: f32,
-    /// Mass randomisation, +- fraction (thesis: 5 / 10 %).
+    /// The original's oscillation test: the force sampled at 60 Hz, a rolling mean over 10
+    /// samples, fails when it falls faster than this, newtons per sample.
+    pub oscillation_drop_n: f32,
+    /// Mass randomisation, +- fraction, on top of the catalogue's weight variants (0: as the
+    /// original, whose five variants are the randomisation).
     pub mass_jitter: f32,
-    /// Friction coefficient range of objects (the bin is `bin_friction`).
+    /// Friction coefficient range of objects (the original: 0.2).
     pub friction_range: [f32; 2],
-    /// Bin surface friction.
+    /// Bin surface friction (the original: 0.4; rapier averages the two, as PhysX does).
     pub bin_friction: f32,
     /// Controller noise: lateral position error of the cup, standard deviation, metres.
     pub controller_position_sigma_m: f32,
@@ -76,25 +90,28 @@ impl Default for SimConfig {
         Self {
             step_s: 1.0 / 240.0,
             solver_iterations: 8,
-            settle_max_s: 2.0,
-            drop_height_m: 0.002,
-            settle_max_shift_m: 0.03,
+            spawn_x_m: [0.079, 0.109],
+            spawn_y_m: [-0.048, 0.052],
+            spawn_z_m: 0.035,
+            settle_max_s: 2.5,
+            stability_check_s: 0.5,
+            stability_max_shift_m: 0.0055,
+            min_visible_px: 1000,
             rest_speed_m_s: 0.005,
             rest_angular_rad_s: 0.05,
             rest_steps: 6,
             move_threshold_m: 0.001,
             move_threshold_deg: 1.0,
-            push_force_n: 3.0,
+            approach_speed_m_s: 0.15,
+            push_gain_n_s_per_m: 20.0,
             ramp_n_per_s: 30.0,
+            max_force_n: 30.0,
+            cup_wall_allowance_m: 0.002,
             horizon_s: 3.0,
-            topple_deg: 25.0,
-            approach_start_m: 0.10,
-            cup_radius_m: 0.02,
-            cup_height_m: 0.023,
-            tool_length_m: 0.08,
-            mass_jitter: 0.10,
-            friction_range: [0.3, 0.7],
-            bin_friction: 0.5,
+            oscillation_drop_n: 0.8,
+            mass_jitter: 0.0,
+            friction_range: [0.2, 0.2],
+            bin_friction: 0.4,
             controller_position_sigma_m: 0.0015,
             controller_angle_sigma_deg: 2.0,
             seal_force_noise: true,
@@ -152,20 +169,42 @@ impl SimConfig {
             });
         }
         positive("settle_max_s", self.settle_max_s)?;
-        positive("settle_max_shift_m", self.settle_max_shift_m)?;
+        positive("stability_check_s", self.stability_check_s)?;
+        positive("stability_max_shift_m", self.stability_max_shift_m)?;
         positive("rest_speed_m_s", self.rest_speed_m_s)?;
         positive("rest_angular_rad_s", self.rest_angular_rad_s)?;
         positive("move_threshold_m", self.move_threshold_m)?;
         positive("move_threshold_deg", self.move_threshold_deg)?;
-        positive("push_force_n", self.push_force_n)?;
+        positive("approach_speed_m_s", self.approach_speed_m_s)?;
+        positive("push_gain_n_s_per_m", self.push_gain_n_s_per_m)?;
         positive("ramp_n_per_s", self.ramp_n_per_s)?;
+        positive("max_force_n", self.max_force_n)?;
+        if !(self.cup_wall_allowance_m >= 0.0 && self.cup_wall_allowance_m < 0.01) {
+            return Err(SimConfigError {
+                key: "cup_wall_allowance_m",
+                value: self.cup_wall_allowance_m.to_string(),
+                why: "must be in [0, 0.01) metres",
+            });
+        }
         positive("horizon_s", self.horizon_s)?;
-        positive("topple_deg", self.topple_deg)?;
-        positive("approach_start_m", self.approach_start_m)?;
-        positive("cup_radius_m", self.cup_radius_m)?;
-        positive("cup_height_m", self.cup_height_m)?;
-        positive("tool_length_m", self.tool_length_m)?;
+        positive("oscillation_drop_n", self.oscillation_drop_n)?;
         positive("grid_spacing_m", self.grid_spacing_m)?;
+        for (key, [lo, hi]) in [("spawn_x_m", self.spawn_x_m), ("spawn_y_m", self.spawn_y_m)] {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi && lo.abs() < 3.0 && hi.abs() < 3.0) {
+                return Err(SimConfigError {
+                    key,
+                    value: format!("[{lo}, {hi}]"),
+                    why: "must be [low, high] with low <= high, |values| < 3 m",
+                });
+            }
+        }
+        if !(self.spawn_z_m >= 0.0 && self.spawn_z_m < 3.0) {
+            return Err(SimConfigError {
+                key: "spawn_z_m",
+                value: self.spawn_z_m.to_string(),
+                why: "must be in [0, 3) metres",
+            });
+        }
         if self.solver_iterations == 0 {
             return Err(SimConfigError {
                 key: "solver_iterations",
@@ -193,13 +232,6 @@ impl SimConfig {
                 key: "friction_range",
                 value: format!("[{lo}, {hi}]"),
                 why: "must be [low, high] with 0 <= low <= high",
-            });
-        }
-        if !(self.drop_height_m >= 0.0 && self.drop_height_m < 0.1) {
-            return Err(SimConfigError {
-                key: "drop_height_m",
-                value: self.drop_height_m.to_string(),
-                why: "must be in [0, 0.1)",
             });
         }
         for (key, v) in [
@@ -244,14 +276,19 @@ mod tests {
     #[test]
     fn defaults_validate_and_bad_values_name_the_key() {
         SimConfig::default().validate().unwrap();
-        let e = SimConfig::from_toml_str("[sim]\npush_force_n = -1.0\n").unwrap_err();
-        assert!(e.contains("sim.push_force_n = -1"), "{e}");
+        let e = SimConfig::from_toml_str("[sim]\npush_gain_n_s_per_m = -1.0\n").unwrap_err();
+        assert!(e.contains("sim.push_gain_n_s_per_m = -1"), "{e}");
+        let e = SimConfig::from_toml_str("[sim]\nspawn_x_m = [0.2, 0.1]\n").unwrap_err();
+        assert!(e.contains("sim.spawn_x_m"), "{e}");
         let e = SimConfig::from_toml_str("[sim]\nfriction_range = [0.8, 0.2]\n").unwrap_err();
         assert!(e.contains("sim.friction_range"), "{e}");
         let e = SimConfig::from_toml_str("[sim]\nno_such_key = 1\n").unwrap_err();
         assert!(e.contains("no_such_key"), "{e}");
         let c = SimConfig::from_toml_str("[sim]\nhorizon_s = 2.0\n").unwrap();
         assert_eq!(c.horizon_s, 2.0);
-        assert_eq!(c.push_force_n, SimConfig::default().push_force_n);
+        assert_eq!(
+            c.push_gain_n_s_per_m,
+            SimConfig::default().push_gain_n_s_per_m
+        );
     }
 }

@@ -1,16 +1,18 @@
-//! One scene from seed to tensor: generate, settle, observe, crop; and grasp commands from
+//! One scene from seed to tensor: spawn, settle, observe, crop; and grasp commands from
 //! tensor cells through the pipeline's own geometry.
 //!
 //! The observation is `dynamo_capture::observe_scene` of the settled scene (what the capture
 //! stage would publish), the tensor is `dynamo_crop::crop` with the pipeline's crop config,
 //! normals are `dynamo_crop::normals`, and reachability is the reach stage's
 //! `ReachPlanner::try_candidate` from the observation pose. One implementation of each.
+//! Candidates and the reach stage work in the robot base frame; physics in the bin frame, so
+//! a command goes camera -> base -> bin.
 
 use crate::config::SimConfig;
 use crate::grasp::{GraspCommand, Outcome, ReachRefusal};
+use crate::world::spawn_scene;
 use crate::world::{settle, SettledScene};
-use dynamo_capture::scene::generate_scene;
-use dynamo_capture::{noise_seed_of, observe_scene, scene_bin, PreparedFrame};
+use dynamo_capture::{noise_seed_of, observe_scene, scene_bin, BinPlacement, PreparedFrame};
 use dynamo_crop::normals::normal_at;
 use dynamo_crop::{crop, CountsDepth, CropScratch, ImageView};
 use dynamo_pipeline::frames::{boxed_zeroed, CropTensor, DecisionStatus, GraspCandidate, GRID};
@@ -39,6 +41,8 @@ pub struct Episode {
     pub tensor: Box<CropTensor>,
     /// Camera pose in the base frame at exposure.
     pub camera: Isometry3<f64>,
+    /// The bin frame in the base frame.
+    pub bin: BinPlacement,
 }
 
 /// Why no episode came out of a seed.
@@ -84,7 +88,7 @@ pub fn prepare(
     let mut rejected = Vec::new();
     for k in 0..MAX_DRAWS {
         let s = seed.wrapping_add(k << 40);
-        let scene = generate_scene(s, scene_bin(cfg));
+        let scene = spawn_scene(s, scene_bin(cfg), sim);
         let settled = match settle(&scene, sim, s) {
             Ok(x) => x,
             Err(e) => {
@@ -96,6 +100,25 @@ pub fn prepare(
             rejected.push(format!("draw {k}: no target visible enough"));
             continue;
         };
+        // The original redraws a scene in which any object shows fewer than 1000 pixels.
+        let mut px = [0usize; 256];
+        for (&m, &d) in frame.mask.iter().zip(&frame.depth) {
+            if d > 0 {
+                px[m as usize] += 1;
+            }
+        }
+        if let Some(o) = settled
+            .scene
+            .objects
+            .iter()
+            .find(|o| px[o.id as usize] < sim.min_visible_px)
+        {
+            rejected.push(format!(
+                "draw {k}: object {} ({}) shows {} px < {}",
+                o.id, o.name, px[o.id as usize], sim.min_visible_px
+            ));
+            continue;
+        }
         let mut tensor = boxed_zeroed::<CropTensor>();
         if let Err(r) = crop_frame(cfg, &frame, scratch, &mut tensor) {
             rejected.push(format!("draw {k}: crop rejected ({r:?})"));
@@ -110,6 +133,7 @@ pub fn prepare(
             frame,
             tensor,
             camera,
+            bin: BinPlacement::of(cfg),
         });
     }
     Err(EpisodeError {
@@ -126,12 +150,27 @@ pub struct CellGrasp {
     pub cell: usize,
     /// As the reach stage would receive it (camera frame).
     pub candidate: GraspCandidate,
-    /// Base-frame point and approach for the simulator.
+    /// Bin-frame point and approach for the simulator.
     pub command: GraspCommand,
 }
 
-/// Camera-frame candidate -> base-frame command.
-pub fn command_of(camera: &Isometry3<f64>, c: &GraspCandidate) -> GraspCommand {
+/// Camera-frame candidate -> bin-frame command (through the base frame).
+pub fn command_of(ep: &Episode, c: &GraspCandidate) -> GraspCommand {
+    let base = base_command_of(&ep.camera, c);
+    let p = ep
+        .bin
+        .point_to_bin(glam::Vec3::from_array(base.point_m.to_array()));
+    let v = ep
+        .bin
+        .dir_to_bin(glam::Vec3::from_array(base.approach.to_array()));
+    GraspCommand {
+        point_m: Vec3::from_array(p.to_array()),
+        approach: Vec3::from_array(v.to_array()),
+    }
+}
+
+/// Camera-frame candidate -> base-frame point and approach.
+pub fn base_command_of(camera: &Isometry3<f64>, c: &GraspCandidate) -> GraspCommand {
     let p = camera
         * Point3::new(
             c.point_m[0] as f64,
@@ -181,7 +220,7 @@ pub fn grasp_at_cell(
     Some(CellGrasp {
         cell,
         candidate,
-        command: command_of(&ep.camera, &candidate),
+        command: command_of(ep, &candidate),
     })
 }
 
@@ -198,6 +237,7 @@ pub fn reachable(
             let contact = planner.last_contact();
             let refusal = ReachRefusal {
                 status: status.name(),
+                phase: planner.last_phase().name(),
                 link: contact.map(|c| c.link.name()),
                 wall: contact.map(|c| c.wall.name()),
             };

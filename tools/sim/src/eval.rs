@@ -7,10 +7,12 @@
 //!    the affordance map; the cluster stage's selector (DBSCAN, ranking) and candidate
 //!    geometry turn it into ranked candidates;
 //! 3. as the reach stage does, candidates the arm cannot reach are skipped; the first
-//!    `grasps` reachable ones are executed (cycled when there are fewer, e.g. the centroid's
-//!    single point; each attempt draws its own controller noise), each from the settled
-//!    state (the scene is reset, i.e. re-settled, between attempts). No reachable candidate:
-//!    every attempt of that scene fails;
+//!    reachable one is the method's decision, and each of the `grasps` attempts executes it
+//!    (`Protocol::Decision`, the default: what the pipeline would do five times with this
+//!    frame), or attempt k executes the k-th reachable candidate (`Protocol::Ranked`, cycled
+//!    when there are fewer). Each attempt draws its own controller and seal-force noise and
+//!    starts from the settled state (the scene is reset between attempts). No reachable
+//!    candidate: every attempt of that scene fails with the first refusal;
 //! 4. a scene's success rate is successes / grasps; the table gives the mean and the
 //!    standard deviation across scenes per method.
 //!
@@ -19,7 +21,7 @@
 
 use crate::config::SimConfig;
 use crate::episode::{command_of, prepare, reachable, Episode};
-use crate::grasp::{execute, GraspResult, Outcome};
+use crate::grasp::{execute, GraspResult, GraspRig, Outcome};
 use crate::label::{attempt_seed, outcome_counts};
 use dynamo_cluster::{candidates_from_picks, Selector};
 use dynamo_crop::CropScratch;
@@ -66,6 +68,36 @@ impl Method {
     }
 }
 
+/// Which candidates the attempts of one scene execute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Protocol {
+    /// Every attempt executes the method's decision: its best candidate the reach stage
+    /// accepts, what the pipeline would do with this frame (the default).
+    Decision,
+    /// Attempt k executes the k-th reachable candidate in the method's ranking (cycled when
+    /// there are fewer).
+    Ranked,
+}
+
+impl Protocol {
+    /// Parse `decision` or `ranked`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        match s {
+            "decision" => Ok(Self::Decision),
+            "ranked" => Ok(Self::Ranked),
+            other => Err(format!("--protocol {other:?}: expected decision or ranked")),
+        }
+    }
+
+    /// Name in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Decision => "decision",
+            Self::Ranked => "ranked",
+        }
+    }
+}
+
 /// What to evaluate.
 #[derive(Debug, Clone)]
 pub struct EvalPlan {
@@ -79,6 +111,8 @@ pub struct EvalPlan {
     pub methods: Vec<Method>,
     /// Worker threads.
     pub jobs: usize,
+    /// Which candidates the attempts execute.
+    pub protocol: Protocol,
 }
 
 /// One method on one scene.
@@ -88,6 +122,9 @@ pub struct SceneOutcome {
     pub successes: usize,
     /// Every attempt's result.
     pub attempts: Vec<GraspResult>,
+    /// The camera pixel each attempt aimed at (none when nothing was reachable: then the
+    /// first proposal's, if any).
+    pub pixels: Vec<Option<[f32; 2]>>,
     /// Candidates the method proposed (before the reach filter).
     pub proposed: usize,
     /// Of those, reachable.
@@ -136,7 +173,8 @@ fn method_states(cfg: &Config, methods: &[Method]) -> Result<Vec<MethodState>, S
             let mut infer = cfg.infer.clone();
             infer.scorer = m.kind;
             Ok(MethodState {
-                scorer: Scorer::new(&infer).map_err(|e| format!("method {}: {e}", m.name()))?,
+                scorer: Scorer::new(&infer, &cfg.tool)
+                    .map_err(|e| format!("method {}: {e}", m.name()))?,
                 maps: boxed_zeroed::<AffordanceMaps>(),
             })
         })
@@ -164,7 +202,7 @@ pub fn ranked_candidates(
         t,
         picks,
         &cluster,
-        &SealParams::from_config(&cfg.infer),
+        &SealParams::from_config(cfg),
         cfg.infer.normal_radius_m as f32,
         out,
     )
@@ -176,6 +214,7 @@ struct Worker {
     scratch: CropScratch,
     states: Vec<MethodState>,
     selector: Selector,
+    rig: GraspRig,
 }
 
 fn eval_scene(
@@ -190,6 +229,7 @@ fn eval_scene(
         scratch,
         states,
         selector,
+        rig,
     } = w;
     let seed = plan.seed.wrapping_add(index as u64);
     let ep = prepare(cfg, sim, planner, scratch, seed).map_err(|e| e.to_string())?;
@@ -214,6 +254,7 @@ fn eval_scene(
             }
         }
         let mut attempts = Vec::with_capacity(plan.grasps);
+        let mut pixels = Vec::with_capacity(plan.grasps);
         for k in 0..plan.grasps {
             let r = if reach.is_empty() {
                 match first_refusal {
@@ -221,17 +262,25 @@ fn eval_scene(
                     None => GraspResult::from_outcome(Outcome::MissedTarget),
                 }
             } else {
-                let c = &reach[k % reach.len()];
+                let c = match plan.protocol {
+                    Protocol::Decision => &reach[0],
+                    Protocol::Ranked => &reach[k % reach.len()],
+                };
+                pixels.push(Some([c.pixel_u, c.pixel_v]));
                 let seed = attempt_seed(ep.scene_seed, 1_000_000 + k as u64);
                 execute(
                     &ep.settled,
                     target,
-                    &command_of(&ep.camera, c),
+                    &command_of(&ep, c),
                     sim,
+                    rig,
                     seed,
                     false,
                 )
             };
+            if reach.is_empty() {
+                pixels.push((n > 0).then(|| [cands[0].pixel_u, cands[0].pixel_v]));
+            }
             attempts.push(r);
         }
         methods.push(SceneOutcome {
@@ -240,6 +289,7 @@ fn eval_scene(
                 .filter(|r| r.outcome == Outcome::Success)
                 .count(),
             attempts,
+            pixels,
             proposed: n,
             reachable: reach.len(),
         });
@@ -281,6 +331,7 @@ pub fn evaluate(
                         scratch: CropScratch::new(),
                         states,
                         selector: Selector::new(&cfg.cluster),
+                        rig: GraspRig::from_config(cfg),
                     };
                     loop {
                         let index = next.fetch_add(1, Ordering::Relaxed);
@@ -402,6 +453,25 @@ pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
             s.push_str(&format!(",{n}"));
         }
         s.push('\n');
+    }
+    s
+}
+
+/// Every attempt as one JSON object per line: scene, seed, method, attempt, the pixel it aimed
+/// at (what `dynamo sim show --point` takes) and its result.
+pub fn attempts_jsonl(plan: &EvalPlan, scenes: &[SceneEval]) -> String {
+    let mut s = String::new();
+    for sc in scenes {
+        for (m, mo) in plan.methods.iter().zip(&sc.methods) {
+            for (k, (r, px)) in mo.attempts.iter().zip(&mo.pixels).enumerate() {
+                let line = serde_json::json!({
+                    "scene": sc.index, "seed": sc.seed, "method": m.name(), "attempt": k,
+                    "pixel": px, "result": r,
+                });
+                s.push_str(&line.to_string());
+                s.push('\n');
+            }
+        }
     }
     s
 }

@@ -1,32 +1,42 @@
-//! One suction grasp attempt, executed in physics (thesis chapter 3.5).
+//! One suction grasp attempt, executed in physics as the original DYNAMO-GRASP simulator does
+//! (thesis chapter 3.5-3.6; its `calculate_grasp_action`, `detect_target_object_movement`,
+//! `evaluate_suction_grasp_success`, `detect_oscillation`).
 //!
-//! Given a grasp point p and approach v (unit, base frame) on a settled scene:
+//! Given a grasp point p and approach v (unit, bin frame) on a settled scene:
 //! 1. controller noise shifts the cup's line sideways and tilts v;
-//! 2. the tool (cup + shaft, a cylinder of the cup radius) sweeps along v from
-//!    `approach_start_m` before p: if it touches anything but the target first (another
-//!    object, a bin wall), the attempt fails with `Collision`; if the cup's centre line does
-//!    not meet the target, with `MissedTarget`;
+//! 2. the tool chain (cup, rod, EPick body: the pipeline's `[tool]`) sweeps along v from the
+//!    reach stage's pre-grasp: if anything but the target touches it first (another object, a
+//!    bin wall), the attempt fails with `Collision`; if the target is touched first by the rod
+//!    or the body instead of the cup, or the cup's centre line misses it, with `MissedTarget`;
 //! 3. from first contact, every physics step:
-//!    - the contact is where the cup's centre line meets the target's current surface; the
-//!      eight rim points of the cup circle are cast along v onto the target, and S_deform is
-//!      computed from their heights (`dynamo_infer::seal::score_from_rim_heights`, the same
-//!      formula as the analytic scorer); a rim point off the target gives S = 0;
-//!    - while the target moves, the cup pushes with the constant force f_c; once it has been
-//!      at rest for `rest_steps` steps (supported), the force ramps at `ramp_n_per_s` until
-//!      it reaches F(S_deform) (seal formed: success), or the target moves again (back to
-//!      f_c);
-//!    - the target's tilt beyond `topple_deg` fails with `Toppled`; losing the centre line
-//!      contact with `LostContact`; the horizon with `Timeout`;
-//! 4. a success scores `1 - p_move`, p_move = clamp(sum_t |dtran| + (1 - |q_t+1 . q_t|), 0,
-//!    0.3) over the target's motion; a failure scores 0.
+//!    - the contact is where the cup's centre line meets the target's current surface;
+//!      S_deform is measured there along v on the target's exact geometry
+//!      (`dynamo_infer::seal::deform_score`, the pipeline's function, with rim rays cast onto
+//!      the collider); a rim point off the target gives S = 0;
+//!    - while the target moves, the cup is velocity-controlled as the original's arm is: it
+//!      pushes with `gain * (speed - target speed along v)`, at most `gain * speed` (3 N), so
+//!      a free object is shoved along at about the commanded 0.15 m/s with the force it takes;
+//!      once the target has not moved over the last `rest_steps` steps (supported), the force
+//!      ramps at `ramp_n_per_s` until it reaches F(S_deform) + the attempt's noise (seal
+//!      formed), or the target moves again (back to velocity control);
+//!    - losing the centre-line contact is `LostContact`; the horizon is `Timeout`;
+//! 4. a seal with a force trace that drops faster than the original's oscillation test
+//!    allows is `Oscillation`; otherwise `Success`, labelled with the original's rule on the
+//!    target's movement `m = sum |dtran| + (1 - |q_t . q_t+1|)` sampled at 12 Hz: `1 - m`
+//!    below 0.3, 0.7 up to 0.8, 0 beyond (the thesis' `s = 1 - p_move`, p_move = min(m, 0.3),
+//!    plus the code's cut-off). Toppling is not a failure of its own (it is not in the
+//!    original either): a toppled object that ends up supported can still be sealed, and pays
+//!    for its movement.
 //!
-//! Reachability (the reach stage's IK, joint limits, bin collision of the arm) is checked by
+//! Reachability (the reach stage's IK, joint limits, arm and tool vs the pod) is checked by
 //! the caller before physics, with the pipeline's own planner.
 
 use crate::config::SimConfig;
 use crate::world::{build_world, PhysicsScene, SettledScene};
-use dynamo_capture::scene::Shape;
-use dynamo_infer::seal::{score_from_rim_heights, seal_force_n, tangent_basis, RIM_POINTS};
+use dynamo_infer::seal::{
+    deform_score, seal_force_n, tangent_basis, RimContact, RimSurface, SealParams,
+};
+use dynamo_rt_config::{Config, ToolConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -38,6 +48,14 @@ use serde::Serialize;
 
 /// Largest p_move (the thesis' clamp).
 pub const MAX_P_MOVE: f32 = 0.3;
+/// Movement beyond which the original's labelling gives a success the label 0.
+pub const ZERO_LABEL_MOVEMENT: f32 = 0.8;
+/// Rate at which the original sampled the target's pose for the movement sum, Hz.
+const MOVEMENT_SAMPLE_HZ: f32 = 12.0;
+/// Rate of the original's force samples (its 60 Hz control loop), Hz.
+const FORCE_SAMPLE_HZ: f32 = 60.0;
+/// Window of the rolling mean in the oscillation test, force samples.
+const OSCILLATION_WINDOW: usize = 10;
 
 /// How an attempt ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, PartialOrd, Ord)]
@@ -49,14 +67,14 @@ pub enum Outcome {
     Collision,
     /// The arm cannot reach the grasp pose (IK, joint limits, singular approach).
     Unreachable,
-    /// The arm or tool body would hit the bin on the approach (the reach stage's check).
+    /// The arm or tool would hit the pod on the way (the reach stage's check).
     ArmCollision,
-    /// The cup's centre line does not meet the target.
+    /// The cup's centre line does not meet the target, or the tool reaches it before the cup.
     MissedTarget,
     /// The target turned away from under the cup (the centre line left it).
     LostContact,
-    /// The target tilted beyond `topple_deg`.
-    Toppled,
+    /// The seal formed, but the force trace oscillated (the original's test).
+    Oscillation,
     /// No seal within the horizon.
     Timeout,
 }
@@ -70,7 +88,7 @@ impl Outcome {
         Outcome::ArmCollision,
         Outcome::MissedTarget,
         Outcome::LostContact,
-        Outcome::Toppled,
+        Outcome::Oscillation,
         Outcome::Timeout,
     ];
 
@@ -83,13 +101,36 @@ impl Outcome {
             Outcome::ArmCollision => "arm_collision",
             Outcome::MissedTarget => "missed_target",
             Outcome::LostContact => "lost_contact",
-            Outcome::Toppled => "toppled",
+            Outcome::Oscillation => "oscillation",
             Outcome::Timeout => "timeout",
         }
     }
 }
 
-/// One commanded grasp in the base frame.
+/// The tool and where the push starts, from the pipeline's configuration: the simulator
+/// executes the same tool the reach stage plans with.
+#[derive(Debug, Clone)]
+pub struct GraspRig {
+    /// The tool chain.
+    pub tool: ToolConfig,
+    /// The seal model (cup radius and height).
+    pub seal: SealParams,
+    /// Where the straight push starts, metres before p (the reach stage's pre-grasp).
+    pub approach_start_m: f32,
+}
+
+impl GraspRig {
+    /// From the pipeline configuration.
+    pub fn from_config(cfg: &Config) -> Self {
+        Self {
+            tool: cfg.tool.clone(),
+            seal: SealParams::from_config(cfg),
+            approach_start_m: cfg.reach.pregrasp_distance_m as f32,
+        }
+    }
+}
+
+/// One commanded grasp in the bin frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GraspCommand {
     /// Grasp point, metres.
@@ -115,15 +156,29 @@ pub struct TraceSample {
     pub poses: Vec<(u8, [f32; 3], [f32; 4])>,
 }
 
+/// What the tool touched first when that ended the attempt (`collision`, `missed_target`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct FirstTouch {
+    /// The tool part: `cup`, `tool_rod` or `tool_body`.
+    pub part: &'static str,
+    /// The object's instance id; none = a bin wall.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub object: Option<u8>,
+}
+
 /// The result of one attempt.
 #[derive(Debug, Clone, Serialize)]
 pub struct GraspResult {
     /// How it ended.
     pub outcome: Outcome,
-    /// Label: `1 - p_move` on success, else 0.
+    /// Label: the original's rule on the movement for a success (see the module docs), else 0.
     pub score: f32,
-    /// The thesis' p_move (clamped), 0 before contact.
+    /// The thesis' p_move = min(movement, 0.3), 0 before contact.
     pub p_move: f32,
+    /// The target's movement sum (12 Hz samples), unclamped.
+    pub movement: f32,
+    /// Largest rotation of the target from its settled pose during the push, degrees.
+    pub max_tilt_deg: f32,
     /// S_deform at the end (at the seal on success).
     pub s_deform: f32,
     /// Force at the end, newtons.
@@ -133,6 +188,9 @@ pub struct GraspResult {
     /// Why the reach stage refused the grasp (`unreachable` / `arm_collision` outcomes).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reach_refusal: Option<ReachRefusal>,
+    /// What the tool touched first (`collision`, `missed_target` outcomes).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub first_touch: Option<FirstTouch>,
     /// Steps, when tracing.
     #[serde(skip)]
     pub trace: Vec<TraceSample>,
@@ -144,6 +202,8 @@ pub struct GraspResult {
 pub struct ReachRefusal {
     /// The reach stage's status name (`unreachable`, `joint_limit`, `singular`, `collision`, ...).
     pub status: &'static str,
+    /// Where in the motion (`entry`, `entry_path`, `approach`, `trajectory`).
+    pub phase: &'static str,
     /// For `collision`: the link.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub link: Option<&'static str>,
@@ -156,8 +216,8 @@ impl ReachRefusal {
     /// One line for tables: `collision tool_body/floor` or the status alone.
     pub fn label(&self) -> String {
         match (self.link, self.wall) {
-            (Some(l), Some(w)) => format!("{} {l}/{w}", self.status),
-            _ => self.status.to_string(),
+            (Some(l), Some(w)) => format!("{} @{} {l}/{w}", self.status, self.phase),
+            _ => format!("{} @{}", self.status, self.phase),
         }
     }
 }
@@ -169,10 +229,13 @@ impl GraspResult {
             outcome,
             score: 0.0,
             p_move: 0.0,
+            movement: 0.0,
+            max_tilt_deg: 0.0,
             s_deform: 0.0,
             force_n: 0.0,
             steps: 0,
             reach_refusal: None,
+            first_touch: None,
             trace: Vec::new(),
         }
     }
@@ -220,45 +283,120 @@ fn cast_onto(
         .cast_ray(c.position(), &Ray::new(origin, dir), max, true)
 }
 
-/// The first collider the tool touches sweeping from `start` along `dir` over `travel_m`.
+/// The tool's parts as (name, cylinder, distance of its centre behind the cup face).
+fn tool_parts(tool: &ToolConfig) -> [(&'static str, Cylinder, f32); 3] {
+    let face = tool.cup_to_m as f32;
+    let part = |name, r: f64, from: f64, to: f64| {
+        let (from, to) = (from as f32, to as f32);
+        (
+            name,
+            Cylinder::new((to - from) * 0.5, r as f32),
+            face - (from + to) * 0.5,
+        )
+    };
+    [
+        part("cup", tool.cup_radius_m, tool.cup_from_m, tool.cup_to_m),
+        part(
+            "tool_rod",
+            tool.rod_radius_m,
+            tool.rod_from_m,
+            tool.rod_to_m,
+        ),
+        part(
+            "tool_body",
+            tool.body_radius_m,
+            tool.body_from_m,
+            tool.body_to_m,
+        ),
+    ]
+}
+
+/// The first collider a tool part touches when the tool sweeps with its cup face from `start`
+/// along `dir` over `travel_m`: (part name, collider, time of impact). Against the bin walls
+/// the cup counts `cup_wall_allowance_m` narrower (its lip gives way).
 fn first_touch(
     phys: &PhysicsScene,
     start: Vec3,
     dir: Vec3,
     travel_m: f32,
-    cfg: &SimConfig,
-) -> Option<(ColliderHandle, f32)> {
-    // The tool: a cylinder of the cup radius whose front face is at `start`.
-    let tool = Cylinder::new(cfg.tool_length_m * 0.5, cfg.cup_radius_m);
+    tool: &ToolConfig,
+    cup_wall_allowance_m: f32,
+) -> Option<(&'static str, ColliderHandle, f32)> {
+    // Rapier's cylinders stand along their local y: turn y onto the approach.
     let rot = Quat::from_rotation_arc(Vec3::Y, -dir);
-    let pose = Pose::from_parts(start - dir * (cfg.tool_length_m * 0.5), rot);
     let opts = ShapeCastOptions::with_max_time_of_impact(travel_m);
-    let mut best: Option<(ColliderHandle, f32)> = None;
-    for (handle, c) in phys.world.colliders.iter() {
-        if let Ok(Some(hit)) =
-            cast_shapes(&pose, dir, &tool, c.position(), Vec3::ZERO, c.shape(), opts)
-        {
-            if best.is_none_or(|(_, t)| hit.time_of_impact < t) {
-                best = Some((handle, hit.time_of_impact));
+    let mut best: Option<(&'static str, ColliderHandle, f32)> = None;
+    for (name, cyl, behind) in tool_parts(tool) {
+        let pose = Pose::from_parts(start - dir * behind, rot);
+        let narrow = Cylinder::new(
+            cyl.half_height,
+            (cyl.radius - cup_wall_allowance_m).max(1e-4),
+        );
+        for (handle, c) in phys.world.colliders.iter() {
+            let is_wall = !phys.objects.iter().any(|o| o.2 == handle);
+            let shape = if name == "cup" && is_wall {
+                &narrow
+            } else {
+                &cyl
+            };
+            if let Ok(Some(hit)) =
+                cast_shapes(&pose, dir, shape, c.position(), Vec3::ZERO, c.shape(), opts)
+            {
+                if best.is_none_or(|(_, _, t)| hit.time_of_impact < t) {
+                    best = Some((name, handle, hit.time_of_impact));
+                }
             }
         }
     }
     best
 }
 
-/// How far the target turned over, radians. A cuboid: the tilt of its initially vertical
-/// local axis. A cylinder: the change of its axis' angle to the vertical, so a lying
-/// cylinder rolling about its own axis (it moves, and pays p_move) does not count as toppled.
-fn topple_angle_rad(shape: &Shape, initial: Quat, now: Quat) -> f32 {
-    match shape {
-        Shape::Cuboid { .. } => {
-            let up_local = initial.inverse() * Vec3::Z;
-            (now * up_local).dot(Vec3::Z).clamp(-1.0, 1.0).acos()
-        }
-        Shape::Cylinder { .. } => {
-            let elevation = |q: Quat| (q * Vec3::Z).dot(Vec3::Z).abs().clamp(0.0, 1.0).acos();
-            (elevation(now) - elevation(initial)).abs()
-        }
+/// The target's exact surface for S_deform: rim rays cast onto its collider along v.
+struct ColliderSurface<'a> {
+    phys: &'a PhysicsScene,
+    collider: ColliderHandle,
+    /// Rays start this far behind the rim plane.
+    back_m: f32,
+    /// A rim contact further than this from the rim plane is not under the cup.
+    max_height_m: f32,
+}
+
+impl RimSurface for ColliderSurface<'_> {
+    fn contact(&mut self, rim: [f32; 3], a: [f32; 3]) -> Option<RimContact> {
+        let (rim, a) = (Vec3::from(rim), Vec3::from(a));
+        let t = cast_onto(self.phys, self.collider, rim - a * self.back_m, a, 1.0)?;
+        let height_m = t - self.back_m;
+        (height_m.abs() < self.max_height_m).then_some(RimContact {
+            height_m,
+            lateral_miss_m: 0.0,
+        })
+    }
+}
+
+/// The original's oscillation test on a 60 Hz force trace: a rolling mean over 10 samples
+/// whose gradient (central differences) falls below `-drop` somewhere.
+pub fn oscillates(force_60hz: &[f32], drop: f32) -> bool {
+    if force_60hz.len() < OSCILLATION_WINDOW + 1 {
+        return false;
+    }
+    let means: Vec<f32> = force_60hz
+        .windows(OSCILLATION_WINDOW)
+        .map(|w| w.iter().sum::<f32>() / OSCILLATION_WINDOW as f32)
+        .collect();
+    let n = means.len();
+    let interior = (1..n - 1).map(|i| (means[i + 1] - means[i - 1]) * 0.5);
+    let last = means[n - 1] - means[n - 2];
+    interior.chain([last]).any(|g| g < -drop)
+}
+
+/// The label of a success from the target's movement (the original's rule).
+pub fn success_label(movement: f32) -> f32 {
+    if movement < MAX_P_MOVE {
+        1.0 - movement
+    } else if movement < ZERO_LABEL_MOVEMENT {
+        1.0 - MAX_P_MOVE
+    } else {
+        0.0
     }
 }
 
@@ -269,6 +407,7 @@ pub fn execute(
     target_id: u8,
     command: &GraspCommand,
     cfg: &SimConfig,
+    rig: &GraspRig,
     seed: u64,
     trace: bool,
 ) -> GraspResult {
@@ -294,87 +433,99 @@ pub fn execute(
     else {
         return GraspResult::from_outcome(Outcome::MissedTarget);
     };
-    let line_origin = cmd.point_m - v * cfg.approach_start_m;
-    let travel = cfg.approach_start_m + 0.05;
-    match first_touch(&phys, line_origin, v, travel, cfg) {
-        Some((c, _)) if c == target_collider => {}
-        Some(_) => return GraspResult::from_outcome(Outcome::Collision),
+    let line_origin = cmd.point_m - v * rig.approach_start_m;
+    let travel = rig.approach_start_m + 0.05;
+    let object_of = |c: ColliderHandle| phys.objects.iter().find(|o| o.2 == c).map(|o| o.0);
+    match first_touch(
+        &phys,
+        line_origin,
+        v,
+        travel,
+        &rig.tool,
+        cfg.cup_wall_allowance_m,
+    ) {
+        Some(("cup", c, _)) if c == target_collider => {}
+        Some((part, c, _)) => {
+            let outcome = if c == target_collider {
+                Outcome::MissedTarget
+            } else {
+                Outcome::Collision
+            };
+            return GraspResult {
+                first_touch: Some(FirstTouch {
+                    part,
+                    object: object_of(c),
+                }),
+                ..GraspResult::from_outcome(outcome)
+            };
+        }
         None => return GraspResult::from_outcome(Outcome::MissedTarget),
     }
     if cast_onto(&phys, target_collider, line_origin, v, travel).is_none() {
         return GraspResult::from_outcome(Outcome::MissedTarget);
     }
-    let (t1, t2) = tangent_basis(v.to_array());
-    let (t1, t2) = (Vec3::from(t1), Vec3::from(t2));
-    let rim: [Vec3; RIM_POINTS] = std::array::from_fn(|k| {
-        let a = k as f32 * std::f32::consts::TAU / RIM_POINTS as f32;
-        (t1 * a.cos() + t2 * a.sin()) * cfg.cup_radius_m
-    });
     let initial_rot = *phys.world.bodies[target_body].rotation();
-    let target_shape = settled
-        .scene
-        .objects
-        .iter()
-        .find(|o| o.id == target_id)
-        .map(|o| o.shape)
-        .expect("the target is a scene object");
-    let mut prev_t = phys.world.bodies[target_body].translation();
-    let mut prev_q = initial_rot;
-    let mut movement = 0.0f32;
-    let mut force = cfg.push_force_n;
-    let mut ramping = false;
-    let mut window = vec![(prev_t, prev_q); cfg.rest_steps];
+    let mut window =
+        vec![(phys.world.bodies[target_body].translation(), initial_rot); cfg.rest_steps];
     let move_angle = cfg.move_threshold_deg.to_radians();
+    let movement_every = ((1.0 / MOVEMENT_SAMPLE_HZ) / cfg.step_s).round().max(1.0) as usize;
+    let force_every = ((1.0 / FORCE_SAMPLE_HZ) / cfg.step_s).round().max(1.0) as usize;
+    let mut last_pose = window[0];
+    let mut movement = 0.0f32;
+    let mut max_tilt = 0.0f32;
+    let mut force_trace: Vec<f32> = Vec::with_capacity(cfg.horizon_steps() / force_every + 1);
+    let max_force = cfg.push_gain_n_s_per_m * cfg.approach_speed_m_s;
+    let mut force = max_force;
     let mut samples = Vec::new();
-    let topple = cfg.topple_deg.to_radians();
     let mut s_deform = 0.0f32;
     let horizon = cfg.horizon_steps();
-    let finish = |outcome: Outcome, movement: f32, s: f32, f: f32, steps: usize, samples| {
-        let p_move = movement.clamp(0.0, MAX_P_MOVE);
-        GraspResult {
-            outcome,
-            score: if outcome == Outcome::Success {
-                1.0 - p_move
-            } else {
-                0.0
-            },
-            p_move,
-            s_deform: s,
-            force_n: f,
-            steps: steps as u32,
-            reach_refusal: None,
-            trace: samples,
-        }
-    };
+    let end =
+        |outcome: Outcome, movement: f32, tilt: f32, s: f32, f: f32, steps: usize, samples| {
+            GraspResult {
+                outcome,
+                score: if outcome == Outcome::Success {
+                    success_label(movement)
+                } else {
+                    0.0
+                },
+                p_move: movement.min(MAX_P_MOVE),
+                movement,
+                max_tilt_deg: tilt.to_degrees(),
+                s_deform: s,
+                force_n: f,
+                steps: steps as u32,
+                reach_refusal: None,
+                first_touch: None,
+                trace: samples,
+            }
+        };
     for step in 0..horizon {
         // Contact and seal on the target's current surface.
         let Some(toi) = cast_onto(&phys, target_collider, line_origin, v, 1.0) else {
-            return finish(Outcome::LostContact, movement, 0.0, force, step, samples);
+            return end(
+                Outcome::LostContact,
+                movement,
+                max_tilt,
+                0.0,
+                force,
+                step,
+                samples,
+            );
         };
         let contact = line_origin + v * toi;
-        let mut heights = [0.0f32; RIM_POINTS];
-        let mut rim_on_target = true;
-        for (h, r) in heights.iter_mut().zip(&rim) {
-            match cast_onto(&phys, target_collider, line_origin + *r, v, 1.0) {
-                Some(t) if (t - toi).abs() < 2.0 * cfg.cup_height_m => *h = t,
-                _ => {
-                    rim_on_target = false;
-                    break;
-                }
-            }
-        }
-        s_deform = if rim_on_target {
-            score_from_rim_heights(&heights, cfg.cup_height_m)
-        } else {
-            0.0
+        let mut surface = ColliderSurface {
+            phys: &phys,
+            collider: target_collider,
+            back_m: rig.approach_start_m,
+            max_height_m: 2.0 * rig.seal.cup_height_m,
         };
+        s_deform = deform_score(&mut surface, contact.to_array(), v.to_array(), &rig.seal);
         let required = seal_force_n(s_deform).map(|(mean, sd)| (mean + force_noise * sd).max(0.5));
-        // Force control: constant push while moving, ramp once supported. Motion is judged
-        // over a window of steps, so contact jitter against a wall is not "moving".
-        let (t_now, q_now) = {
-            let b = &phys.world.bodies[target_body];
-            (b.translation(), *b.rotation())
-        };
+        // Is the target moving? Judged over a window of steps, so contact jitter against a
+        // wall is not "moving".
+        let b = &phys.world.bodies[target_body];
+        let (t_now, q_now) = (b.translation(), *b.rotation());
+        let speed_along_v = b.velocity_at_point(contact).dot(v);
         let slot = step % window.len();
         let (t_then, q_then) = window[slot];
         let full = step >= window.len();
@@ -382,19 +533,27 @@ pub fn execute(
             && ((t_now - t_then).length() > cfg.move_threshold_m
                 || q_now.angle_between(q_then) > move_angle);
         window[slot] = (t_now, q_now);
-        if moving {
-            ramping = false;
-            force = cfg.push_force_n;
-        } else if full {
-            ramping = true;
+        let ramping = full && !moving;
+        if !ramping {
+            // Velocity control: what it takes to keep the object at the commanded speed.
+            force = (cfg.push_gain_n_s_per_m * (cfg.approach_speed_m_s - speed_along_v))
+                .clamp(0.0, max_force);
         }
         if ramping {
             if let Some(req) = required {
                 if force >= req {
-                    return finish(Outcome::Success, movement, s_deform, force, step, samples);
+                    let outcome = if oscillates(&force_trace, cfg.oscillation_drop_n) {
+                        Outcome::Oscillation
+                    } else {
+                        Outcome::Success
+                    };
+                    return end(outcome, movement, max_tilt, s_deform, force, step, samples);
                 }
             }
-            force += cfg.ramp_n_per_s * cfg.step_s;
+            force = (force + cfg.ramp_n_per_s * cfg.step_s).min(cfg.max_force_n);
+        }
+        if step % force_every == 0 {
+            force_trace.push(force);
         }
         if trace {
             samples.push(TraceSample {
@@ -421,26 +580,43 @@ pub fn execute(
         phys.world.step();
         let body = &phys.world.bodies[target_body];
         let (t, q) = (body.translation(), *body.rotation());
-        movement += (t - prev_t).length() + (1.0 - q.dot(prev_q).abs());
-        prev_t = t;
-        prev_q = q;
-        if topple_angle_rad(&target_shape, initial_rot, q) > topple {
-            return finish(
-                Outcome::Toppled,
-                movement,
-                s_deform,
-                force,
-                step + 1,
-                samples,
-            );
+        max_tilt = max_tilt.max(q.angle_between(initial_rot));
+        if (step + 1) % movement_every == 0 {
+            let (t0, q0) = last_pose;
+            movement += (t - t0).length() + (1.0 - q.dot(q0).abs());
+            last_pose = (t, q);
         }
     }
-    finish(
+    end(
         Outcome::Timeout,
         movement,
+        max_tilt,
         s_deform,
         force,
         horizon,
         samples,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn oscillation_test_follows_the_original() {
+        // A steady ramp does not oscillate; a 10 N collapse within a few samples does.
+        let ramp: Vec<f32> = (0..60).map(|i| i as f32 * 0.2).collect();
+        assert!(!oscillates(&ramp, 0.8));
+        let mut collapse = ramp.clone();
+        collapse.extend([2.0; 20]);
+        assert!(oscillates(&collapse, 0.8));
+        assert!(!oscillates(&[5.0; 5], 0.8));
+    }
+
+    #[test]
+    fn success_labels_follow_the_originals_rule() {
+        assert!((success_label(0.05) - 0.95).abs() < 1e-6);
+        assert_eq!(success_label(0.5), 0.7);
+        assert_eq!(success_label(0.9), 0.0);
+    }
 }

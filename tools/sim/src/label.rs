@@ -9,7 +9,7 @@
 
 use crate::config::SimConfig;
 use crate::episode::{grasp_at_cell, reachable, CellGrasp, Episode};
-use crate::grasp::{execute, GraspResult, Outcome};
+use crate::grasp::{execute, GraspResult, GraspRig, Outcome};
 use dynamo_crop::normals::NormalMap;
 use dynamo_infer::seal::{seal_map, SealParams};
 use dynamo_pipeline::frames::{GRID, GRID_CELLS};
@@ -53,6 +53,7 @@ pub struct LabelledGrasp {
 
 /// Scratch reused across scenes.
 pub struct Labeller {
+    rig: GraspRig,
     normals: NormalMap,
     seal: Vec<f32>,
     params: SealParams,
@@ -63,9 +64,10 @@ impl Labeller {
     /// For the pipeline configuration's seal and normal settings.
     pub fn new(cfg: &Config) -> Self {
         Self {
+            rig: GraspRig::from_config(cfg),
             normals: NormalMap::new(),
             seal: vec![0.0; GRID_CELLS],
-            params: SealParams::from_config(&cfg.infer),
+            params: SealParams::from_config(cfg),
             normal_radius_m: cfg.infer.normal_radius_m as f32,
         }
     }
@@ -154,6 +156,7 @@ impl Labeller {
                 ep,
                 &g,
                 sim,
+                &self.rig,
                 planner,
                 target,
                 attempt_seed(ep.scene_seed, cell as u64),
@@ -184,10 +187,12 @@ pub fn attempt_seed(scene_seed: u64, k: u64) -> u64 {
 }
 
 /// Reachability, then physics.
+#[allow(clippy::too_many_arguments)]
 pub fn attempt(
     ep: &Episode,
     g: &CellGrasp,
     sim: &SimConfig,
+    rig: &GraspRig,
     planner: &mut ReachPlanner,
     target: u8,
     seed: u64,
@@ -196,7 +201,7 @@ pub fn attempt(
     if let Err((outcome, refusal)) = reachable(planner, ep, &g.candidate) {
         return GraspResult::from_refusal(outcome, refusal);
     }
-    execute(&ep.settled, target, &g.command, sim, seed, trace)
+    execute(&ep.settled, target, &g.command, sim, rig, seed, trace)
 }
 
 /// Reach refusals of a set of grasps by reason (`collision tool_body/floor`, `joint_limit`, ...).

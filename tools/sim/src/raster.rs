@@ -27,6 +27,8 @@ pub struct Canvas {
     pub height: usize,
     /// Pixels.
     pub rgb: Vec<u8>,
+    /// Drawing is limited to this rectangle (x0, y0, x1, y1 exclusive) when set.
+    pub clip: Option<(i64, i64, i64, i64)>,
 }
 
 /// 5x7 glyphs: 7 rows, the low 5 bits of each (bit 4 = leftmost column).
@@ -95,11 +97,17 @@ impl Canvas {
             width,
             height,
             rgb: vec![255; width * height * 3],
+            clip: None,
         }
     }
 
     /// Set one pixel (clipped).
     pub fn put(&mut self, x: i64, y: i64, c: Rgb) {
+        if let Some((x0, y0, x1, y1)) = self.clip {
+            if x < x0 || y < y0 || x >= x1 || y >= y1 {
+                return;
+            }
+        }
         if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
             let i = (y as usize * self.width + x as usize) * 3;
             self.rgb[i..i + 3].copy_from_slice(&c);

@@ -3,6 +3,10 @@
 //! Top row: the camera's view (depth as grey, the target tinted orange, other objects blue)
 //! at four moments of the attempt, cropped around the grasp pixel, with the cup's contact
 //! marked; below: commanded force, the force the seal needs now, and S_deform over time.
+//! The first view also draws the tool chain (cup, rod, EPick body) and the arm's wrist and
+//! forearm at the joints the reach stage checked last: the grasp pose of a planned attempt,
+//! or where it stopped for a refusal, with the link that hit the pod in red and named in the
+//! title.
 
 use crate::config::SimConfig;
 use crate::episode::{grasp_at_cell, prepare, Episode};
@@ -11,11 +15,13 @@ use crate::label::{attempt, attempt_seed};
 use crate::raster::{Canvas, Rgb, BLACK, GREY, PALETTE};
 use crate::world::rotation_to_scene;
 use dynamo_capture::camera_model;
-use dynamo_capture::scene::{render, Noise, Scene};
+use dynamo_capture::scene::{render, CameraModel, Noise, Scene};
 use dynamo_cluster::nearest_surface_cell;
 use dynamo_crop::CropScratch;
 use dynamo_pipeline::frames::GRID;
+use dynamo_reach::collision::LinkShape;
 use dynamo_reach::planner::ReachPlanner;
+use dynamo_reach::planner::{ArmLink, LinkShapes};
 use dynamo_rt_config::Config;
 use std::path::Path;
 
@@ -94,16 +100,20 @@ pub fn show(
     let g = grasp_at_cell(&ep, r * GRID + c, normal_radius, 0.0)
         .ok_or_else(|| format!("--point {} {}: no surface normal there", pixel.0, pixel.1))?;
     let target = ep.frame.target_id as u8;
+    let rig = crate::grasp::GraspRig::from_config(cfg);
     let result = attempt(
         &ep,
         &g,
         sim,
+        &rig,
         &mut planner,
         target,
         attempt_seed(ep.scene_seed, (r * GRID + c) as u64),
         true,
     );
-    draw(cfg, &ep, &g.candidate, &result, out)?;
+    let joints = planner.last_joints();
+    let links = joints.map(|q| planner.link_shapes(&q));
+    draw(cfg, &ep, &g.candidate, &result, links.as_ref(), out)?;
     Ok(ShowResult {
         result,
         cell: (r, c),
@@ -111,14 +121,68 @@ pub fn show(
     })
 }
 
+/// Project a base-frame point into the (base-frame) camera's image.
+fn project(cam: &CameraModel, p: &nalgebra::Vector3<f64>) -> Option<(f32, f32)> {
+    let q = cam.rotation.transpose()
+        * (glam::Vec3::new(p.x as f32, p.y as f32, p.z as f32) - cam.position);
+    (q.z > 0.01).then(|| (cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy))
+}
+
+/// Outline of a link: its two end rings and four lines along it.
+fn draw_link(
+    canvas: &mut Canvas,
+    cam: &CameraModel,
+    link: &LinkShape,
+    to_panel: impl Fn((f32, f32)) -> (i64, i64),
+    colour: Rgb,
+) {
+    let axis = link.b - link.a;
+    let len = axis.norm();
+    if len < 1e-9 {
+        return;
+    }
+    let u = axis / len;
+    let helper = if u.x.abs() < 0.9 {
+        nalgebra::Vector3::x()
+    } else {
+        nalgebra::Vector3::y()
+    };
+    let e1 = u.cross(&helper).normalize();
+    let e2 = u.cross(&e1);
+    const N: usize = 16;
+    let ring = |c: nalgebra::Vector3<f64>| -> Vec<Option<(i64, i64)>> {
+        (0..=N)
+            .map(|i| {
+                let t = i as f64 * std::f64::consts::TAU / N as f64;
+                project(cam, &(c + (e1 * t.cos() + e2 * t.sin()) * link.radius)).map(&to_panel)
+            })
+            .collect()
+    };
+    let (ra, rb) = (ring(link.a), ring(link.b));
+    for r in [&ra, &rb] {
+        for w in r.windows(2) {
+            if let (Some(p), Some(q)) = (w[0], w[1]) {
+                canvas.line(p.0, p.1, q.0, q.1, colour, 1);
+            }
+        }
+    }
+    for i in (0..N).step_by(N / 4) {
+        if let (Some(p), Some(q)) = (ra[i], rb[i]) {
+            canvas.line(p.0, p.1, q.0, q.1, colour, 1);
+        }
+    }
+}
+
 fn draw(
     cfg: &Config,
     ep: &Episode,
     cand: &dynamo_pipeline::frames::GraspCandidate,
     result: &GraspResult,
+    links: Option<&LinkShapes>,
     out: &Path,
 ) -> Result<(), String> {
-    let cam = camera_model(cfg, &ep.frame.joints_rad);
+    let cam_base = camera_model(cfg, &ep.frame.joints_rad);
+    let cam = ep.bin.camera_to_bin(&cam_base);
     let chart_h = 260usize;
     let header = 40usize;
     let width = PANEL.0 * 4;
@@ -135,7 +199,19 @@ fn draw(
         result.s_deform,
         result.force_n
     );
-    canvas.text(8, 12, &title, BLACK, 2);
+    canvas.text(8, 6, &title, BLACK, 2);
+    let detail = match (&result.reach_refusal, &result.first_touch) {
+        (Some(r), _) => format!("reach stage: {}", r.label()),
+        (None, Some(t)) => format!(
+            "the {} touched {} first",
+            t.part,
+            t.object
+                .map(|id| format!("object {id}"))
+                .unwrap_or_else(|| "the bin".into())
+        ),
+        _ => String::new(),
+    };
+    canvas.text(8, 24, &detail, [180, 0, 0], 1);
     // Moments: first contact, thirds, last step (or the observation when no physics ran).
     let samples: Vec<Option<&TraceSample>> = if result.trace.is_empty() {
         vec![None]
@@ -163,6 +239,21 @@ fn draw(
             0,
         );
         let px = (k * PANEL.0) as i64;
+        // Grey over the depth range shown in the panel.
+        let (mut near, mut far) = (f32::INFINITY, 0.0f32);
+        for y in 0..PANEL.1 as i64 {
+            for x in 0..PANEL.0 as i64 {
+                let (u, v) = (ox + x, oy + y);
+                if u >= 0 && v >= 0 && u < img.width as i64 && v < img.height as i64 {
+                    let d = img.depth_m[v as usize * img.width + u as usize];
+                    if d > 0.0 {
+                        near = near.min(d);
+                        far = far.max(d);
+                    }
+                }
+            }
+        }
+        let span = (far - near).max(0.05);
         for y in 0..PANEL.1 as i64 {
             for x in 0..PANEL.0 as i64 {
                 let (u, v) = (ox + x, oy + y);
@@ -172,7 +263,7 @@ fn draw(
                 let i = v as usize * img.width + u as usize;
                 let d = img.depth_m[i];
                 let g = if d > 0.0 {
-                    (255.0 * (1.0 - ((d - 0.3) / 0.6).clamp(0.0, 1.0))) as u8
+                    (40.0 + 215.0 * (1.0 - ((d - near) / span).clamp(0.0, 1.0))) as u8
                 } else {
                     0
                 };
@@ -182,6 +273,33 @@ fn draw(
                     _ => tint(g, PALETTE[0]),
                 };
                 canvas.put(px + x, header as i64 + y, col);
+            }
+        }
+        if k == 0 {
+            if let Some(links) = links {
+                let hit = result
+                    .reach_refusal
+                    .and_then(|r| r.link)
+                    .unwrap_or_default();
+                let to_panel =
+                    |(u, v): (f32, f32)| (px + u as i64 - ox, header as i64 + v as i64 - oy);
+                canvas.clip = Some((
+                    px,
+                    header as i64,
+                    px + PANEL.0 as i64,
+                    (header + PANEL.1) as i64,
+                ));
+                for (shape, link) in links.iter().zip(ArmLink::ALL) {
+                    let colour = if link.name() == hit {
+                        [230, 20, 20]
+                    } else if shape.flat_ends {
+                        [240, 200, 0]
+                    } else {
+                        [0, 200, 220]
+                    };
+                    draw_link(&mut canvas, &cam_base, shape, to_panel, colour);
+                }
+                canvas.clip = None;
             }
         }
         // Grasp pixel.

@@ -1,17 +1,22 @@
-//! A bin scene as a rapier3d world, and settling it by physics.
+//! A bin scene as a rapier3d world: the original's spawn, settling, and the re-spawn check.
 //!
-//! The bin's five walls (the face toward the robot is open) are fixed 20 mm boxes around the
-//! interior; each object is a dynamic body with its randomised mass and friction. Rapier's
-//! cylinders stand along their local y, ours along local z, so cylinder colliders carry a
-//! 90 degree rotation about x. Gravity is -z in the robot base frame.
+//! Everything is in the bin frame (x into the bin from its opening, z up, gravity -z). The
+//! bin's five walls (the opening is open) are fixed 20 mm boxes around the interior; each
+//! object is a dynamic body with its mass and friction. Rapier's cylinders stand along their
+//! local y, ours along local z, so cylinder colliders carry a 90 degree rotation about x.
 //!
-//! Settling drops the generator's placement from a few millimetres and steps until every
-//! object has been at rest for a few steps. A scene that does not come to rest in time, loses
-//! an object out of the bin, or has an object shift further than a stable placement would
-//! (it toppled or slid off its support) is rejected: the caller draws another one.
+//! Spawning follows the original DYNAMO-GRASP environment: 1-3 catalogue objects, each in a
+//! uniformly random orientation (three Euler angles in [0, 2 pi)), centred in a small region
+//! near the back of the bin, all released at once. The original places them at one height and
+//! lets PhysX push overlapping bodies apart; ours are raised until they overlap nothing and
+//! fall from there (rapier's depenetration of interpenetrating bodies is not PhysX's).
+//! Settling steps until every object has been at rest for a few steps; a scene that does not
+//! come to rest in time or loses an object out of the bin is redrawn, and so is one whose
+//! settled poses, placed again at rest, drift by more than a few millimetres (the original's
+//! stability check by re-spawning).
 
 use crate::config::SimConfig;
-use dynamo_capture::scene::{Bin, Scene, SceneObject, Shape};
+use dynamo_capture::scene::{draw_objects, Bin, Scene, SceneObject, Shape, FIRST_OBJECT_ID};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Quat, Vec3};
@@ -49,9 +54,9 @@ pub enum SettleFailure {
     /// An object left the bin.
     #[error("an object left the bin")]
     LeftBin,
-    /// An object moved further than `settle_max_shift_m`.
-    #[error("an object shifted while settling")]
-    Shifted,
+    /// The settled poses drift when placed again at rest.
+    #[error("the settled poses are not stable when re-spawned")]
+    Unstable,
 }
 
 /// The rapier world of one scene with the handle of each object.
@@ -86,6 +91,23 @@ pub fn draw_props(scene: &Scene, cfg: &SimConfig, seed: u64) -> Vec<ObjectProps>
             }
         })
         .collect()
+}
+
+/// The object's collision shape and its pose in the object's frame.
+pub fn object_shape(o: &SceneObject) -> (SharedShape, Pose) {
+    match o.shape {
+        Shape::Cuboid { half } => (SharedShape::cuboid(half.x, half.y, half.z), Pose::IDENTITY),
+        Shape::Cylinder {
+            radius,
+            half_height,
+        } => (
+            SharedShape::cylinder(half_height, radius),
+            Pose::from_parts(
+                Vec3::ZERO,
+                Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
+            ),
+        ),
+    }
 }
 
 fn object_collider(o: &SceneObject, p: &ObjectProps) -> ColliderBuilder {
@@ -219,37 +241,145 @@ fn inside_bin(bin: &Bin, p: glam::Vec3) -> bool {
     p.cmpge(bin.min - slack).all() && p.cmple(bin.max + slack).all()
 }
 
-/// Settle a generated scene. `seed` draws the object properties.
-pub fn settle(scene: &Scene, cfg: &SimConfig, seed: u64) -> Result<SettledScene, SettleFailure> {
-    let props = draw_props(scene, cfg, seed);
-    let mut phys = build_world(&scene.bin, &scene.objects, &props, cfg, cfg.drop_height_m);
-    let max_steps = (cfg.settle_max_s / cfg.step_s).ceil() as usize;
+/// Whether two objects' shapes overlap (exact, parry).
+fn overlaps(a: &SceneObject, b: &SceneObject) -> bool {
+    let (sa, la) = object_shape(a);
+    let (sb, lb) = object_shape(b);
+    let pa = pose_of(a) * la;
+    let pb = pose_of(b) * lb;
+    rapier3d::parry::query::intersection_test(&pa, sa.as_ref(), &pb, sb.as_ref())
+        .map(|r| r.intersecting)
+        .unwrap_or(true)
+}
+
+/// Clearance kept to the walls and between spawned objects, metres.
+const SPAWN_MARGIN_M: f32 = 0.002;
+/// Orientation draws per object before it is left out.
+const SPAWN_TRIES: usize = 50;
+/// Height step while raising an object clear of the others, metres.
+const RAISE_STEP_M: f32 = 0.002;
+
+/// The original's spawn of scene `seed` (see the module docs): objects in random
+/// orientations near the back of the bin, clear of the walls and of each other, not settled.
+pub fn spawn_scene(seed: u64, bin: Bin, cfg: &SimConfig) -> Scene {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let drawn = draw_objects(&mut rng);
+    let m = SPAWN_MARGIN_M;
+    let mut objects: Vec<SceneObject> = Vec::with_capacity(drawn.len());
+    let uniform = |rng: &mut ChaCha8Rng, [lo, hi]: [f32; 2]| {
+        if hi > lo {
+            rng.random_range(lo..hi)
+        } else {
+            lo
+        }
+    };
+    for &(kind, mass_kg) in &drawn {
+        for _ in 0..SPAWN_TRIES {
+            let tau = std::f32::consts::TAU;
+            let (ax, ay, az) = (
+                rng.random_range(0.0..tau),
+                rng.random_range(0.0..tau),
+                rng.random_range(0.0..tau),
+            );
+            let mut obj = SceneObject {
+                id: FIRST_OBJECT_ID + objects.len() as u8,
+                name: kind.name,
+                shape: kind.shape,
+                rotation: glam::Mat3::from_euler(glam::EulerRot::XYZ, ax, ay, az),
+                position: glam::Vec3::ZERO,
+                mass_kg,
+            };
+            let h = obj.aabb_half();
+            let x = uniform(&mut rng, cfg.spawn_x_m);
+            let y = uniform(&mut rng, cfg.spawn_y_m);
+            let (x_lo, x_hi) = (bin.min.x + h.x + m, bin.max.x - h.x - m);
+            let (y_lo, y_hi) = (bin.min.y + h.y + m, bin.max.y - h.y - m);
+            if x_lo > x_hi || y_lo > y_hi {
+                continue; // does not fit the bin this way round
+            }
+            obj.position = glam::Vec3::new(
+                x.clamp(x_lo, x_hi),
+                y.clamp(y_lo, y_hi),
+                (bin.min.z + cfg.spawn_z_m).max(bin.min.z + h.z + m),
+            );
+            while obj.position.z + h.z <= bin.max.z - m && objects.iter().any(|o| overlaps(&obj, o))
+            {
+                obj.position.z += RAISE_STEP_M;
+            }
+            if obj.position.z + h.z > bin.max.z - m {
+                continue; // no room under the ceiling
+            }
+            objects.push(obj);
+            break;
+        }
+    }
+    if objects.is_empty() {
+        // 50 orientations of the first object into an empty bin cannot all fail for the
+        // catalogue's sizes; keep the function total anyway.
+        let (kind, mass_kg) = drawn[0];
+        let mut obj = SceneObject {
+            id: FIRST_OBJECT_ID,
+            name: kind.name,
+            shape: kind.shape,
+            rotation: glam::Mat3::IDENTITY,
+            position: glam::Vec3::ZERO,
+            mass_kg,
+        };
+        let h = obj.aabb_half();
+        obj.position = glam::Vec3::new(
+            (bin.min.x + bin.max.x) * 0.5,
+            (bin.min.y + bin.max.y) * 0.5,
+            bin.min.z + h.z + m,
+        );
+        objects.push(obj);
+    }
+    Scene { seed, bin, objects }
+}
+
+/// Step until every object has been at rest for `rest_steps` steps or `max_steps` passed;
+/// returns the steps taken and whether it came to rest.
+fn run_until_rest(phys: &mut PhysicsScene, cfg: &SimConfig, max_steps: usize) -> (usize, bool) {
     let mut still = 0usize;
-    let mut steps = 0usize;
-    while steps < max_steps {
+    for step in 1..=max_steps {
         phys.world.step();
-        steps += 1;
         if phys.at_rest(cfg) {
             still += 1;
             if still >= cfg.rest_steps {
-                break;
+                return (step, true);
             }
         } else {
             still = 0;
         }
     }
+    (max_steps, false)
+}
+
+/// Settle a spawned scene. `seed` draws the object properties.
+pub fn settle(scene: &Scene, cfg: &SimConfig, seed: u64) -> Result<SettledScene, SettleFailure> {
+    let props = draw_props(scene, cfg, seed);
+    let mut phys = build_world(&scene.bin, &scene.objects, &props, cfg, 0.0);
+    let max_steps = (cfg.settle_max_s / cfg.step_s).ceil() as usize;
+    let (steps, rested) = run_until_rest(&mut phys, cfg, max_steps);
     let settled = phys.current_objects(&scene.objects);
-    for (before, after) in scene.objects.iter().zip(&settled) {
-        if !inside_bin(&scene.bin, after.position) {
-            return Err(SettleFailure::LeftBin);
-        }
-        if (after.position - before.position).length() > cfg.settle_max_shift_m + cfg.drop_height_m
-        {
-            return Err(SettleFailure::Shifted);
-        }
+    if settled.iter().any(|o| !inside_bin(&scene.bin, o.position)) {
+        return Err(SettleFailure::LeftBin);
     }
-    if still < cfg.rest_steps {
+    if !rested {
         return Err(SettleFailure::NotAtRest);
+    }
+    // The re-spawn check: the settled poses, placed again at rest, must stay put.
+    let mut again = build_world(&scene.bin, &settled, &props, cfg, 0.0);
+    let check_steps = (cfg.stability_check_s / cfg.step_s).ceil() as usize;
+    for _ in 0..check_steps {
+        again.world.step();
+    }
+    let drift: f32 = settled
+        .iter()
+        .zip(again.current_objects(&settled))
+        .map(|(a, b)| (a.position - b.position).length())
+        .sum();
+    if drift.is_nan() || drift > cfg.stability_max_shift_m {
+        return Err(SettleFailure::Unstable);
     }
     Ok(SettledScene {
         scene: Scene {
@@ -264,33 +394,42 @@ pub fn settle(scene: &Scene, cfg: &SimConfig, seed: u64) -> Result<SettledScene,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dynamo_capture::scene::generate_scene;
 
     fn bin() -> Bin {
-        Bin::from_center_size([0.75, -0.18, 0.30], [0.30, 0.40, 0.25])
+        Bin::from_size(dynamo_rt_config::DYNAMO_GRASP_BIN_SIZE_M)
     }
 
     #[test]
-    fn generated_scenes_mostly_settle_in_place_and_deterministically() {
+    fn spawned_scenes_overlap_nothing_and_settle_deterministically() {
         let cfg = SimConfig::default();
         let mut ok = 0;
         for seed in 0..30 {
-            let s = generate_scene(seed, bin());
-            let a = settle(&s, &cfg, seed);
-            let b = settle(&s, &cfg, seed);
-            match (a, b) {
+            let s = spawn_scene(seed, bin(), &cfg);
+            assert_eq!(s, spawn_scene(seed, bin(), &cfg));
+            assert!((1..=3).contains(&s.objects.len()));
+            for (i, a) in s.objects.iter().enumerate() {
+                let h = a.aabb_half();
+                assert!(
+                    a.position.z - h.z >= s.bin.min.z,
+                    "seed {seed}: below the floor"
+                );
+                assert!(
+                    a.position.z + h.z <= s.bin.max.z,
+                    "seed {seed}: above the ceiling"
+                );
+                for b in &s.objects[i + 1..] {
+                    assert!(!overlaps(a, b), "seed {seed}: spawned objects overlap");
+                }
+            }
+            match (settle(&s, &cfg, seed), settle(&s, &cfg, seed)) {
                 (Ok(a), Ok(b)) => {
                     assert_eq!(a.scene, b.scene, "seed {seed} not deterministic");
                     ok += 1;
-                    for (o0, o1) in s.objects.iter().zip(&a.scene.objects) {
-                        // Resting placements stay within a few millimetres.
-                        assert!((o0.position - o1.position).length() < 0.035);
-                    }
                 }
                 (Err(a), Err(b)) => assert_eq!(a, b),
                 _ => panic!("seed {seed}: settling differs between runs"),
             }
         }
-        assert!(ok >= 20, "only {ok} of 30 scenes settled");
+        assert!(ok >= 15, "only {ok} of 30 scenes settled");
     }
 }
