@@ -114,9 +114,9 @@ pub enum RejectReason {
     BadDepthUnit = 3,
     /// The target has no valid depth (all zero / NaN / out of range).
     NoValidDepth = 4,
-    /// The target id does not occur in the instance mask.
+    /// The target id is 0 (the background), above 255, or does not occur in the mask.
     TargetAbsent = 5,
-    /// A joint position at exposure is not finite.
+    /// A joint position at exposure is not finite or outside the arm's limits.
     BadJointState = 6,
     /// `original` crop: the 256 px window leaves the image.
     WindowOutsideImage = 7,
@@ -124,7 +124,8 @@ pub enum RejectReason {
     CorruptSample = 8,
     /// The inference backend failed on this frame.
     InferenceFailed = 9,
-    /// The cluster stage could not find the tensor of this frame (overwritten on its edge).
+    /// Retired: the cluster stage once joined maps to tensors and could miss one; the tensor
+    /// now travels with its maps ([`AffordanceMaps::tensor`]). Kept so the code stays taken.
     TensorUnavailable = 10,
 }
 
@@ -223,15 +224,18 @@ impl core::fmt::Debug for CameraFrame {
 
 impl CameraFrame {
     /// Check what another process wrote before anything reads the pixels: dimensions within
-    /// capacity, intrinsics and depth unit finite and positive, principal point inside the
-    /// image, joint positions finite.
+    /// capacity, intrinsics physically plausible (focal lengths 1..=100 000 px, aspect within
+    /// 1:4..4:1, principal point inside the image), depth unit between 1 um and 1 cm, the
+    /// target a mask id other than the background, joint positions finite (their range is
+    /// checked against the arm's limits by the crop stage).
     pub fn validate(&self) -> Result<(), RejectReason> {
         let (w, h) = (self.width as usize, self.height as usize);
         if w == 0 || h == 0 || w > MAX_WIDTH || h > MAX_HEIGHT {
             return Err(RejectReason::BadDimensions);
         }
-        let finite_pos = |x: f32| x.is_finite() && x > 0.0;
-        if !finite_pos(self.fx) || !finite_pos(self.fy) {
+        let focal_ok = |x: f32| x.is_finite() && (1.0..=100_000.0).contains(&x);
+        if !focal_ok(self.fx) || !focal_ok(self.fy) || !(0.25..=4.0).contains(&(self.fx / self.fy))
+        {
             return Err(RejectReason::BadIntrinsics);
         }
         if !(self.cx.is_finite() && self.cy.is_finite())
@@ -242,8 +246,11 @@ impl CameraFrame {
         {
             return Err(RejectReason::BadIntrinsics);
         }
-        if !finite_pos(self.depth_unit_m) {
+        if !(self.depth_unit_m.is_finite() && (1e-6..=0.01).contains(&self.depth_unit_m)) {
             return Err(RejectReason::BadDepthUnit);
+        }
+        if self.target_id == 0 || self.target_id > 255 {
+            return Err(RejectReason::TargetAbsent);
         }
         if !self.joint_positions_rad.iter().all(|q| q.is_finite()) {
             return Err(RejectReason::BadJointState);
@@ -339,6 +346,19 @@ impl core::fmt::Debug for CropTensor {
 }
 
 impl CropTensor {
+    /// Copy another tensor into this one in place (no temporary on the stack: 1.1 MiB).
+    pub fn copy_from(&mut self, other: &CropTensor) {
+        self.grid_to_pixel = other.grid_to_pixel;
+        self.intrinsics = other.intrinsics;
+        self.joint_positions_rad = other.joint_positions_rad;
+        self.target_id = other.target_id;
+        self.target_cells = other.target_cells;
+        self.mode = other.mode;
+        self.reserved = other.reserved;
+        self.data.copy_from_slice(&other.data);
+        self.valid.copy_from_slice(&other.valid);
+    }
+
     /// One channel (0 = x, 1 = y, 2 = z, 3 = mask).
     pub fn channel(&self, c: usize) -> &[f32] {
         &self.data[c * GRID_CELLS..(c + 1) * GRID_CELLS]
@@ -373,7 +393,11 @@ impl CropTensor {
 }
 
 /// Affordance edge payload: up to three 256x256 maps (affordance in [0, 1], roll and pitch in
-/// radians), same cell order as the tensor.
+/// radians), same cell order as the tensor, and the tensor they were computed from.
+///
+/// The tensor travels with its maps (the inference stage copies it, ~1.1 MiB, tens of
+/// microseconds) so that no consumer has to join maps to tensors: a join by sequence number
+/// mixes frames when a camera restarts its numbering, and loses tensors under load.
 #[repr(C)]
 #[derive(ZeroCopySend)]
 #[type_name("dynamo::AffordanceMaps")]
@@ -384,6 +408,8 @@ pub struct AffordanceMaps {
     pub scorer: u32,
     /// `maps[m * GRID_CELLS + row * GRID + col]`.
     pub maps: [f32; MAX_MAPS * GRID_CELLS],
+    /// The crop tensor the maps were computed from.
+    pub tensor: CropTensor,
 }
 
 impl core::fmt::Debug for AffordanceMaps {
@@ -401,12 +427,12 @@ impl AffordanceMaps {
         &self.maps[..GRID_CELLS]
     }
 
-    /// Check what another process wrote.
+    /// Check what another process wrote: counts and codes in range, the tensor valid.
     pub fn validate(&self) -> Result<(), RejectReason> {
         if self.map_count == 0 || self.map_count as usize > MAX_MAPS || self.scorer > 2 {
             return Err(RejectReason::CorruptSample);
         }
-        Ok(())
+        self.tensor.validate()
     }
 }
 

@@ -126,6 +126,8 @@ pub struct StageReport {
     pub rejected: u64,
     /// Output loans that failed (counted as drops of the output edge).
     pub loan_failures: u64,
+    /// Times the input's sequence numbering restarted (a restarted or second producer).
+    pub sequence_restarts: u64,
     /// Thread CPU time, ns.
     pub cpu_time_ns: u64,
     /// Heap allocations made while processing frames (loan to publish), if counted.
@@ -147,6 +149,7 @@ impl StageReport {
             published: 0,
             rejected: 0,
             loan_failures: 0,
+            sequence_restarts: 0,
             cpu_time_ns: 0,
             allocations: None,
             warnings: Vec::new(),

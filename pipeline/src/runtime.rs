@@ -152,6 +152,30 @@ fn wait_set() -> Result<WaitSet<Ipc>, PipelineError> {
         })
 }
 
+/// Make a header that an external process wrote safe to account with: what only the
+/// pipeline may set is cleared (a reject reason, later stages' times, upstream losses), the
+/// camera's own times are kept when plausible, and a missing or future publish or capture time
+/// becomes the receive time `now_ns` (drivers that follow the contract leave the publish time
+/// 0; queueing then reads 0 instead of a saturated 10 s).
+pub fn sanitize_driver_header(h: &mut FrameHeader, now_ns: u64) {
+    h.reject_reason = 0;
+    h.frames_lost_upstream = 0;
+    h.reserved = 0;
+    let (enter, leave) = (h.stage_enter_ns[0], h.stage_leave_ns[0]);
+    h.stage_enter_ns = [0; crate::frames::STAGE_COUNT];
+    h.stage_leave_ns = [0; crate::frames::STAGE_COUNT];
+    if enter <= leave && leave <= now_ns {
+        h.stage_enter_ns[0] = enter;
+        h.stage_leave_ns[0] = leave;
+    }
+    if h.publish_time_ns == 0 || h.publish_time_ns > now_ns {
+        h.publish_time_ns = now_ns;
+    }
+    if h.capture_time_ns == 0 || h.capture_time_ns > now_ns {
+        h.capture_time_ns = h.publish_time_ns;
+    }
+}
+
 /// Run one processing stage on the calling thread until `stop` is set.
 ///
 /// `ready` receives one message once the ports exist (so a launcher can start upstream
@@ -232,7 +256,10 @@ where
         };
         let enter = now_ns();
         let allocs_before = crate::rt::thread_allocations();
-        let in_header = *sample.user_header();
+        let mut in_header = *sample.user_header();
+        if S::Input::WRITTEN_BY_DRIVERS {
+            sanitize_driver_header(&mut in_header, enter);
+        }
         let mut header = in_header;
         header.stage_enter_ns[settings.id as usize] = enter;
         let mut out = match output.loan() {
@@ -262,7 +289,7 @@ where
         spin_for_us(settings.cfg.inject_delay_us);
         let leave = now_ns();
         header.stage_leave_ns[settings.id as usize] = leave;
-        header.frames_lost_upstream = in_header.frames_lost_upstream + input.drops();
+        header.frames_lost_upstream = in_header.frames_lost_upstream.saturating_add(input.drops());
         let published = output.send(out, header)?;
         count_allocations(&mut report, allocs_before);
         report.published += 1;
@@ -289,6 +316,7 @@ where
         );
     }
     report.drops = input.drops();
+    report.sequence_restarts = input.restarts();
     report.cpu_time_ns = crate::rt::thread_cpu_time_ns() - cpu_start;
     Ok(StageOutcome {
         report,

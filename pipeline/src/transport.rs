@@ -34,7 +34,7 @@ pub type Ipc = ipc::Service;
 pub enum Edge {
     /// capture -> crop: [`CameraFrame`].
     Camera,
-    /// crop -> infer (and cluster): [`CropTensor`].
+    /// crop -> infer: [`CropTensor`].
     Tensor,
     /// infer -> cluster: [`AffordanceMaps`].
     Affordance,
@@ -68,8 +68,7 @@ impl Edge {
 pub struct EdgeQos {
     /// Samples each subscriber can queue before the oldest is overwritten.
     pub subscriber_buffer: usize,
-    /// Samples a subscriber may hold at once (the cluster stage holds a tensor while it waits
-    /// for the matching affordance map).
+    /// Samples a subscriber may hold at once.
     pub subscriber_borrowed: usize,
     /// Subscriber ports on the service.
     pub max_subscribers: usize,
@@ -89,7 +88,14 @@ pub fn edge_qos(edge: Edge) -> EdgeQos {
             max_publishers: 2,
         },
         Edge::Tensor => EdgeQos {
-            subscriber_buffer: 4,
+            subscriber_buffer: 2,
+            subscriber_borrowed: 2,
+            max_subscribers: 4,
+            max_publishers: 2,
+        },
+        // 1.9 MiB samples (the maps carry their tensor): few slots.
+        Edge::Affordance => EdgeQos {
+            subscriber_buffer: 2,
             subscriber_borrowed: 2,
             max_subscribers: 4,
             max_publishers: 2,
@@ -120,12 +126,16 @@ pub fn edge_qos(edge: Edge) -> EdgeQos {
 pub trait EdgePayload: Debug + ZeroCopySend + 'static {
     /// The edge it travels on.
     const EDGE: Edge;
+    /// External processes publish it (camera drivers, robot bridges): its header fields are
+    /// not trusted (`runtime::sanitize_driver_header`).
+    const WRITTEN_BY_DRIVERS: bool = false;
     /// Validation of a sample written by another process (sizes, counts, finite numbers).
     fn validate(&self) -> Result<(), RejectReason>;
 }
 
 impl EdgePayload for CameraFrame {
     const EDGE: Edge = Edge::Camera;
+    const WRITTEN_BY_DRIVERS: bool = true;
     fn validate(&self) -> Result<(), RejectReason> {
         CameraFrame::validate(self)
     }
@@ -165,6 +175,7 @@ impl EdgePayload for crate::stats::StatsSample {
 }
 impl EdgePayload for RobotState {
     const EDGE: Edge = Edge::RobotState;
+    const WRITTEN_BY_DRIVERS: bool = true;
     fn validate(&self) -> Result<(), RejectReason> {
         if self.is_valid() {
             Ok(())
@@ -172,6 +183,49 @@ impl EdgePayload for RobotState {
             Err(RejectReason::CorruptSample)
         }
     }
+}
+
+/// The longest edge name (with `robot_state`, the longest service name a pipeline builds).
+const LONGEST_EDGE: &str = "robot_state";
+/// The longest node name a pipeline builds: `dynamo_<stage>_<pid>` or `dynamo_monitor_<pid>`.
+const LONGEST_NODE: &str = "dynamo_monitor_4294967295";
+
+/// Check that the names a configuration makes fit iceoryx2's limits, so `dynamo config
+/// check` refuses what start-up would (a 300-character prefix would pass validation and fail
+/// with iceoryx2's `ExceedsMaximumLength` when the first service opens).
+pub fn check_names(cfg: &dynamo_rt_config::Config) -> Result<(), dynamo_rt_config::ConfigError> {
+    let prefix = cfg.pipeline.service_prefix();
+    let longest = format!("{prefix}{LONGEST_EDGE}");
+    if longest.len() > ServiceName::max_len() || ServiceName::new(&longest).is_err() {
+        return Err(dynamo_rt_config::ConfigError::Invalid {
+            key: "pipeline.prefix".into(),
+            value: format!("{prefix:?}"),
+            why: format!(
+                "service names would be up to {} characters ({longest:?}); iceoryx2 allows {}",
+                longest.len(),
+                ServiceName::max_len()
+            ),
+        });
+    }
+    if NodeName::new(LONGEST_NODE).is_err() {
+        return Err(dynamo_rt_config::ConfigError::Invalid {
+            key: "pipeline".into(),
+            value: LONGEST_NODE.into(),
+            why: format!(
+                "node names are limited to {} characters",
+                NodeName::max_len()
+            ),
+        });
+    }
+    let fp = &cfg.pipeline.iceoryx2_file_prefix;
+    if FileName::new(fp.as_bytes()).is_err() {
+        return Err(dynamo_rt_config::ConfigError::Invalid {
+            key: "pipeline.iceoryx2_file_prefix".into(),
+            value: format!("{fp:?}"),
+            why: "not a valid iceoryx2 file name prefix".into(),
+        });
+    }
+    Ok(())
 }
 
 /// Where the services live: the service-name prefix and the iceoryx2 configuration.
@@ -393,12 +447,20 @@ impl<T: EdgePayload> EdgePublisher<T> {
     }
 }
 
+/// The largest sequence gap counted as lost frames; a larger jump (or a step back) is the
+/// producer restarting its numbering (a restarted driver, a second publisher), counted as a
+/// restart instead of as billions of drops.
+pub const MAX_SEQUENCE_GAP: u64 = 1000;
+
 /// Counts frames lost on one edge from sequence gaps, net of upstream losses.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct DropTracker {
     last: Option<(u64, u64)>,
     /// Frames lost on this edge so far.
     pub drops: u64,
+    /// Times the producer's numbering restarted (stepped back, repeated, or jumped by more
+    /// than [`MAX_SEQUENCE_GAP`]).
+    pub restarts: u64,
 }
 
 impl DropTracker {
@@ -407,12 +469,14 @@ impl DropTracker {
         let seq = header.sequence;
         let lost_up = header.frames_lost_upstream;
         if let Some((last_seq, last_lost_up)) = self.last {
-            if seq > last_seq {
-                let gap = seq - last_seq - 1;
-                let upstream_new = lost_up.saturating_sub(last_lost_up);
-                self.drops += gap.saturating_sub(upstream_new);
+            let upstream_new = lost_up.saturating_sub(last_lost_up);
+            match seq.checked_sub(last_seq) {
+                Some(step) if step >= 1 && step - 1 <= MAX_SEQUENCE_GAP + upstream_new => {
+                    self.drops += (step - 1).saturating_sub(upstream_new);
+                }
+                // Back, repeated or far ahead: a new numbering; resynchronise.
+                _ => self.restarts += 1,
             }
-            // seq <= last_seq: the producer restarted (sequence reset); resynchronise.
         }
         self.last = Some((seq, lost_up));
     }
@@ -434,7 +498,14 @@ pub struct EdgeSubscriber<T: EdgePayload> {
 impl<T: EdgePayload> EdgeSubscriber<T> {
     fn observe(&self, header: &FrameHeader) {
         let mut t = self.tracker.get();
-        t.observe(header);
+        if T::WRITTEN_BY_DRIVERS {
+            // A driver's loss counter is not ours to trust: every gap is this edge's.
+            let mut h = *header;
+            h.frames_lost_upstream = 0;
+            t.observe(&h);
+        } else {
+            t.observe(header);
+        }
         self.tracker.set(t);
         self.received.set(self.received.get() + 1);
     }
@@ -474,6 +545,11 @@ impl<T: EdgePayload> EdgeSubscriber<T> {
     /// Frames lost on this edge so far.
     pub fn drops(&self) -> u64 {
         self.tracker.get().drops
+    }
+
+    /// Times the producer's numbering restarted (see [`DropTracker::restarts`]).
+    pub fn restarts(&self) -> u64 {
+        self.tracker.get().restarts
     }
 
     /// Count `n` frames as lost on this edge (e.g. a join that could not match them).
@@ -530,5 +606,11 @@ mod tests {
         t.observe(&h(0, 0)); // producer restarted
         t.observe(&h(1, 0));
         assert_eq!(t.drops, 3);
+        assert_eq!(t.restarts, 1);
+        t.observe(&h(1, 0)); // the same number again: a new numbering, not a drop
+        t.observe(&h(u64::MAX, 0)); // a jump to 2^64 - 1 is not 1.8e19 lost frames
+        t.observe(&h(3, 0));
+        assert_eq!(t.drops, 3);
+        assert_eq!(t.restarts, 4);
     }
 }

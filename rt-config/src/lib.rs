@@ -8,6 +8,7 @@
 //! key with its value, e.g. `stages.crop.budget_us = 0: a budget must be > 0`.
 
 mod cell;
+pub mod files;
 mod robot;
 
 pub use cell::*;
@@ -388,15 +389,47 @@ pub enum Scorer {
     Model,
 }
 
+/// The models compiled into the binary (models/README.md).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum BuiltinModel {
+    /// The shipped DYNAMO-GRASP model (L_Ymax loss, labels with the p_move penalty).
+    DynamoGrasp,
+    /// The thesis' "Dyn w/ MSR" ablation: the same network trained with the plain MSE.
+    DynamoGraspMsr,
+    /// The thesis' "Dyn w/o PEN" ablation: trained on labels without the p_move penalty.
+    DynamoGraspNoPenalty,
+}
+
+impl BuiltinModel {
+    /// Every built-in model.
+    pub const ALL: [BuiltinModel; 3] = [
+        BuiltinModel::DynamoGrasp,
+        BuiltinModel::DynamoGraspMsr,
+        BuiltinModel::DynamoGraspNoPenalty,
+    ];
+
+    /// Its name in configuration files.
+    pub fn name(self) -> &'static str {
+        match self {
+            BuiltinModel::DynamoGrasp => "dynamo-grasp",
+            BuiltinModel::DynamoGraspMsr => "dynamo-grasp-msr",
+            BuiltinModel::DynamoGraspNoPenalty => "dynamo-grasp-no-penalty",
+        }
+    }
+}
+
 /// Inference settings.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct InferConfig {
     /// The affordance producer.
     pub scorer: Scorer,
-    /// ONNX file for `scorer = "model"`; empty = the shipped model compiled into the binary
-    /// (models/dynamo_grasp_fast.onnx, see models/README.md).
+    /// ONNX file for `scorer = "model"`; empty = the built-in model `builtin_model`.
     pub model_path: String,
+    /// The model compiled into the binary that `scorer = "model"` runs when `model_path` is
+    /// empty: the shipped model or one of the thesis' ablations (models/README.md).
+    pub builtin_model: BuiltinModel,
     /// Threads for tract's matrix multiplications (1 = single-threaded, the default: on the
     /// shipped model a second thread does not pay; see `dynamo bench infer`).
     pub threads: usize,
@@ -417,6 +450,7 @@ impl Default for InferConfig {
         Self {
             scorer: Scorer::Model,
             model_path: String::new(),
+            builtin_model: BuiltinModel::DynamoGrasp,
             threads: 1,
             rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,
@@ -521,10 +555,7 @@ impl Config {
 
     /// Read, parse and validate a TOML file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = read_config_text(path)?;
         let cfg = Self::from_toml_str(&text, &path.display().to_string())?;
         cfg.validate()?;
         Ok(cfg)
@@ -581,11 +612,11 @@ impl Config {
                 "1..=32 characters of letters, digits, _ - .",
             ));
         }
-        if !(p.camera_rate_hz.is_finite() && p.camera_rate_hz > 0.0 && p.camera_rate_hz <= 1000.0) {
+        if !(p.camera_rate_hz.is_finite() && (0.1..=1000.0).contains(&p.camera_rate_hz)) {
             return Err(invalid(
                 "pipeline.camera_rate_hz",
                 p.camera_rate_hz,
-                "must be in (0, 1000]",
+                "must be in [0.1, 1000] Hz (a slower camera would not produce a frame in 10 s)",
             ));
         }
         if p.end_to_end_budget_us == 0 {
@@ -838,6 +869,18 @@ impl Config {
         self.robot.validate()?;
         Ok(())
     }
+}
+
+/// Largest configuration file read, bytes.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// A configuration file's text: a regular file of at most [`MAX_CONFIG_BYTES`] (never a FIFO
+/// or device read without end).
+pub fn read_config_text(path: &Path) -> Result<String, ConfigError> {
+    files::read_text_bounded(path, MAX_CONFIG_BYTES).map_err(|e| ConfigError::Read {
+        path: path.display().to_string(),
+        source: std::io::Error::other(e.to_string()),
+    })
 }
 
 /// Overlay `top` onto `base`: tables merge recursively, other values replace.

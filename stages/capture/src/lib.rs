@@ -13,6 +13,7 @@
 
 pub mod recording;
 pub mod scene;
+pub mod stream;
 
 use dynamo_pipeline::frames::{CameraFrame, MAX_PIXELS};
 use dynamo_pipeline::runtime::Source;
@@ -262,14 +263,17 @@ impl Source for SyntheticSource {
     }
 }
 
-/// A recording decoded ahead at start-up.
+/// A recording streamed from disk ([`stream::FrameStream`]): frame 0 read at start-up, the
+/// rest decoded a few frames ahead.
 pub struct ReplaySource {
-    frames: Vec<PreparedFrame>,
-    looping: bool,
+    stream: stream::FrameStream,
+    /// The frame being published and the one before (returned to be dropped off the hot path
+    /// by keeping it until the next swap).
+    current: Option<stream::StreamedFrame>,
 }
 
 impl ReplaySource {
-    /// Load every frame of a recording (fails at start-up on any bad file).
+    /// Open a recording (fails at start-up when it or its first frame cannot be read).
     pub fn open(
         dir: &std::path::Path,
         overrides: MetaOverrides,
@@ -277,24 +281,22 @@ impl ReplaySource {
     ) -> Result<Self, PipelineError> {
         let rec =
             Recording::open(dir, overrides).map_err(|e| PipelineError::Startup(e.to_string()))?;
-        let mut frames = Vec::with_capacity(rec.len());
-        for i in 0..rec.len() {
-            let f = rec
-                .load(i)
-                .map_err(|e| PipelineError::Startup(e.to_string()))?;
-            frames.push(PreparedFrame::from_recorded(&f));
-        }
-        Ok(Self { frames, looping })
+        let stream = stream::FrameStream::open(rec, looping)
+            .map_err(|e| PipelineError::Startup(e.to_string()))?;
+        Ok(Self {
+            stream,
+            current: None,
+        })
     }
 
-    /// Frames loaded.
+    /// Frames in the recording.
     pub fn len(&self) -> usize {
-        self.frames.len()
+        self.stream.len()
     }
 
     /// True if empty (never after `open`).
     pub fn is_empty(&self) -> bool {
-        self.frames.is_empty()
+        self.stream.is_empty()
     }
 }
 
@@ -305,11 +307,18 @@ impl Source for ReplaySource {
         capture_time_ns: u64,
         out: &mut CameraFrame,
     ) -> Result<bool, PipelineError> {
-        let n = self.frames.len() as u64;
-        if !self.looping && sequence >= n {
-            return Ok(false);
+        match self
+            .stream
+            .next_frame()
+            .map_err(|e| PipelineError::Source(format!("replay: {e}")))?
+        {
+            stream::Next::Frame(f) => {
+                f.frame.write_into(sequence, capture_time_ns, out);
+                // The previous frame's buffers are freed here, one frame later.
+                self.current = Some(f);
+                Ok(true)
+            }
+            stream::Next::End => Ok(false),
         }
-        self.frames[(sequence % n) as usize].write_into(sequence, capture_time_ns, out);
-        Ok(true)
     }
 }

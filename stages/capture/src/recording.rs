@@ -12,7 +12,10 @@
 //! (`depth_image*.npy` + `segmask*.npy`, no meta) are read too; their intrinsics and target
 //! id come from [`MetaOverrides`] (`--preset dynamo-grasp` or flags).
 //!
-//! Every reader error names the file and what is wrong with it.
+//! Every reader error names the file and what is wrong with it. Files are opened through
+//! `dynamo_rt_config::files`: regular files only (a FIFO or device is refused, never waited
+//! on), with a size limit checked before reading, and the names a meta file gives must lie in
+//! the recording's directory (no `..`, no absolute paths, no symlinks out).
 
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -20,8 +23,8 @@ use std::path::{Path, PathBuf};
 /// A recording problem, naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
-    /// I/O failure.
-    #[error("{path}: {why}")]
+    /// I/O failure (`path` empty when `why` names the file itself).
+    #[error("{}{why}", if path.is_empty() { String::new() } else { format!("{path}: ") })]
     Io {
         /// The file.
         path: String,
@@ -49,6 +52,22 @@ pub enum RecordingError {
     /// The directory holds no frames.
     #[error("{0}: no frames found (expected frame_*.json or depth_image*.npy files)")]
     Empty(String),
+}
+
+/// Largest meta file read, bytes.
+const MAX_META_BYTES: u64 = 1 << 20;
+/// Largest image file read, bytes (a 1024x768 float64 .npy is 6.3 MB).
+const MAX_IMAGE_BYTES: u64 = 64 << 20;
+
+fn file_err(e: dynamo_rt_config::files::FileError) -> RecordingError {
+    RecordingError::Io {
+        path: String::new(),
+        why: e.to_string(),
+    }
+}
+
+fn open_image(path: &Path) -> Result<std::fs::File, RecordingError> {
+    dynamo_rt_config::files::open_regular(path, MAX_IMAGE_BYTES).map_err(file_err)
 }
 
 fn io_err(path: &Path, e: impl ToString) -> RecordingError {
@@ -225,10 +244,14 @@ impl Recording {
             let name = file_name(f);
             if name.starts_with("frame_") && name.ends_with(".json") {
                 let meta = read_meta(f)?;
+                let inside = |name: &str| {
+                    dynamo_rt_config::files::file_in_dir(dir, name)
+                        .map_err(|e| fmt_err(f, e.to_string()))
+                };
                 entries.push(FrameEntry {
                     meta_path: Some(f.clone()),
-                    depth_path: dir.join(&meta.depth),
-                    mask_path: dir.join(&meta.mask),
+                    depth_path: inside(&meta.depth)?,
+                    mask_path: inside(&meta.mask)?,
                 });
             }
         }
@@ -364,7 +387,8 @@ fn dynamo_grasp_target(dir: &Path, files: &[PathBuf]) -> Option<u32> {
 
 /// Read and parse a frame meta file.
 pub fn read_meta(path: &Path) -> Result<FrameMeta, RecordingError> {
-    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    let text =
+        dynamo_rt_config::files::read_text_bounded(path, MAX_META_BYTES).map_err(file_err)?;
     serde_json::from_str(&text).map_err(|e| fmt_err(path, format!("bad frame meta: {e}")))
 }
 
@@ -378,7 +402,7 @@ fn read_npy(
     ),
     RecordingError,
 > {
-    let f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let f = open_image(path)?;
     let npy = npyz::NpyFile::new(std::io::BufReader::new(f))
         .map_err(|e| fmt_err(path, format!("not a readable .npy file: {e}")))?;
     let shape = npy.shape().to_vec();
@@ -510,7 +534,7 @@ fn has_ext(p: &Path, ext: &str) -> bool {
 
 /// Decode a greyscale PNG (8 or 16 bit) into u16 pixels.
 fn read_png(path: &Path) -> Result<(Vec<u16>, usize, usize, u8), RecordingError> {
-    let f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let f = open_image(path)?;
     let mut decoder = png::Decoder::new(std::io::BufReader::new(f));
     decoder.set_transformations(png::Transformations::IDENTITY);
     let mut reader = decoder
@@ -650,7 +674,7 @@ pub fn write_npy_i32(path: &Path, shape: &[u64], data: &[i32]) -> Result<(), Rec
 
 /// Read a float .npy array of any shape, returning (shape, data).
 pub fn read_npy_f32(path: &Path) -> Result<(Vec<u64>, Vec<f32>), RecordingError> {
-    let f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let f = open_image(path)?;
     let npy = npyz::NpyFile::new(std::io::BufReader::new(f))
         .map_err(|e| fmt_err(path, format!("not a readable .npy file: {e}")))?;
     let shape = npy.shape().to_vec();

@@ -23,9 +23,7 @@ use dbscan::GridDbscan;
 use dynamo_crop::normals::normal_at;
 use dynamo_infer::seal::{seal_score, SealParams};
 use dynamo_pipeline::frames::*;
-use dynamo_pipeline::runtime::{Stage, StageEnv};
-use dynamo_pipeline::transport::{EdgeSubscriber, InSample};
-use dynamo_pipeline::PipelineError;
+use dynamo_pipeline::runtime::Stage;
 use dynamo_rt_config::{ClusterConfig, InferConfig, ToolConfig};
 
 /// How far (cells) to look for a valid target cell when a candidate falls on a hole.
@@ -230,54 +228,23 @@ pub fn candidates_from_picks(
     n
 }
 
-/// The cluster stage: affordance maps in (joined with their tensor by sequence number),
+/// The cluster stage: affordance maps (with the tensor they were computed from) in,
 /// candidates out.
 pub struct ClusterStage {
     selector: Selector,
     cfg: ClusterConfig,
     seal: SealParams,
     normal_radius_m: f32,
-    tensors: EdgeSubscriber<CropTensor>,
-    held: Option<InSample<CropTensor>>,
 }
 
 impl ClusterStage {
-    /// Preallocate and open the tensor side input on the stage's node.
-    pub fn new(
-        env: &StageEnv,
-        cfg: &ClusterConfig,
-        infer: &InferConfig,
-        tool: &ToolConfig,
-    ) -> Result<Self, PipelineError> {
-        Ok(Self {
+    /// Preallocate.
+    pub fn new(cfg: &ClusterConfig, infer: &InferConfig, tool: &ToolConfig) -> Self {
+        Self {
             selector: Selector::new(cfg),
             cfg: cfg.clone(),
             seal: SealParams::new(infer, tool),
             normal_radius_m: infer.normal_radius_m as f32,
-            tensors: env.transport.subscriber::<CropTensor>(env.node)?,
-            held: None,
-        })
-    }
-
-    /// Find the tensor of `sequence` among the held and waiting samples.
-    fn take_tensor(&mut self, sequence: u64) -> Result<bool, PipelineError> {
-        loop {
-            if let Some(h) = &self.held {
-                let s = h.user_header().sequence;
-                if s == sequence {
-                    return Ok(true);
-                }
-                if s > sequence {
-                    return Ok(false); // newer already: this frame's tensor is gone
-                }
-            }
-            match self.tensors.next()? {
-                Some(s) => self.held = Some(s),
-                None => {
-                    self.held = None;
-                    return Ok(false);
-                }
-            }
         }
     }
 }
@@ -288,22 +255,12 @@ impl Stage for ClusterStage {
 
     fn process(
         &mut self,
-        h: &FrameHeader,
+        _h: &FrameHeader,
         input: &AffordanceMaps,
         out: &mut GraspCandidates,
     ) -> Result<(), RejectReason> {
         out.count = 0;
-        if !self
-            .take_tensor(h.sequence)
-            .map_err(|_| RejectReason::CorruptSample)?
-        {
-            return Err(RejectReason::TensorUnavailable);
-        }
-        let tensor_sample = self.held.as_ref().expect("take_tensor found it");
-        let t = tensor_sample.payload();
-        if t.validate().is_err() {
-            return Err(RejectReason::CorruptSample);
-        }
+        let t = &input.tensor;
         out.joint_positions_rad = t.joint_positions_rad;
         out.target_id = t.target_id;
         let picks = self.selector.rank(input.affordance(), t.channel(3));

@@ -133,7 +133,8 @@ fn valid_depth(z: f32, cfg: &CropConfig) -> bool {
 
 /// Target pixel statistics: count, mean column, mean row (f64, as numpy computes them).
 fn target_centroid<D: DepthMetres>(img: &ImageView<D>) -> Option<(usize, f64, f64)> {
-    if img.target_id > 255 {
+    // 0 is the background: never a target.
+    if img.target_id == 0 || img.target_id > 255 {
         return None;
     }
     let t = img.target_id as u8;
@@ -265,7 +266,7 @@ fn target_stats_counts<D: DepthMetres>(
     cfg: &CropConfig,
     scratch: &mut CropScratch,
 ) -> Result<(f64, f64, f32), RejectReason> {
-    if img.target_id > 255 {
+    if img.target_id == 0 || img.target_id > 255 {
         return Err(RejectReason::TargetAbsent);
     }
     let t = img.target_id as u8;
@@ -428,18 +429,27 @@ pub fn crop<D: DepthMetres>(
     }
 }
 
+/// How far beyond its limits a joint position at exposure may read, radians (encoder and
+/// rounding slack; anything further is not this arm).
+pub const JOINT_LIMIT_MARGIN_RAD: f64 = 0.05;
+
 /// The crop stage: camera frame in, tensor out.
 pub struct CropStage {
     cfg: CropConfig,
     scratch: CropScratch,
+    joint_min_rad: [f64; 6],
+    joint_max_rad: [f64; 6],
 }
 
 impl CropStage {
-    /// Preallocate for the largest frame.
-    pub fn new(cfg: CropConfig) -> Self {
+    /// Preallocate for the largest frame; joint positions at exposure must lie within
+    /// `limits` (min, max radians) plus [`JOINT_LIMIT_MARGIN_RAD`].
+    pub fn new(cfg: CropConfig, limits: ([f64; 6], [f64; 6])) -> Self {
         Self {
             cfg,
             scratch: CropScratch::new(),
+            joint_min_rad: limits.0,
+            joint_max_rad: limits.1,
         }
     }
 }
@@ -454,6 +464,16 @@ impl Stage for CropStage {
         input: &CameraFrame,
         out: &mut CropTensor,
     ) -> Result<(), RejectReason> {
+        let within_limits = input
+            .joint_positions_rad
+            .iter()
+            .zip(self.joint_min_rad.iter().zip(&self.joint_max_rad))
+            .all(|(q, (lo, hi))| {
+                *q >= lo - JOINT_LIMIT_MARGIN_RAD && *q <= hi + JOINT_LIMIT_MARGIN_RAD
+            });
+        if !within_limits {
+            return Err(RejectReason::BadJointState);
+        }
         out.joint_positions_rad = input.joint_positions_rad;
         crop(
             &ImageView::of_frame(input),

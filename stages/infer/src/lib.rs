@@ -22,13 +22,28 @@ pub const SHIPPED_MODEL_ONNX: &[u8] = include_bytes!("../../../models/dynamo_gra
 /// How the shipped model is named in messages.
 pub const SHIPPED_MODEL_NAME: &str = "models/dynamo_grasp_fast.onnx (built in)";
 
+/// The ONNX bytes and a name for messages of a built-in model.
+pub fn builtin_model(m: BuiltinModel) -> (&'static [u8], &'static str) {
+    match m {
+        BuiltinModel::DynamoGrasp => (SHIPPED_MODEL_ONNX, SHIPPED_MODEL_NAME),
+        BuiltinModel::DynamoGraspMsr => (
+            include_bytes!("../../../models/ablations/dynamo_grasp_msr.onnx"),
+            "models/ablations/dynamo_grasp_msr.onnx (built in)",
+        ),
+        BuiltinModel::DynamoGraspNoPenalty => (
+            include_bytes!("../../../models/ablations/dynamo_grasp_no_penalty.onnx"),
+            "models/ablations/dynamo_grasp_no_penalty.onnx (built in)",
+        ),
+    }
+}
+
 use dynamo_crop::normals::NormalMap;
 use dynamo_pipeline::frames::{
     AffordanceMaps, CropTensor, FrameHeader, RejectReason, GRID, GRID_CELLS,
 };
 use dynamo_pipeline::runtime::Stage;
 use dynamo_pipeline::PipelineError;
-use dynamo_rt_config::{InferConfig, Scorer as ScorerKind, ToolConfig};
+use dynamo_rt_config::{BuiltinModel, InferConfig, Scorer as ScorerKind, ToolConfig};
 use seal::SealParams;
 
 /// Wire code of each scorer in [`AffordanceMaps::scorer`].
@@ -81,11 +96,14 @@ impl Scorer {
     /// Build the configured scorer; fails (at start-up) for an unavailable backend.
     pub fn new(cfg: &InferConfig, tool: &ToolConfig) -> Result<Self, PipelineError> {
         let model = match cfg.scorer {
-            ScorerKind::Model if cfg.model_path.is_empty() => Some(onnx::OnnxModel::from_bytes(
-                SHIPPED_MODEL_ONNX,
-                std::path::Path::new(SHIPPED_MODEL_NAME),
-                cfg.threads,
-            )?),
+            ScorerKind::Model if cfg.model_path.is_empty() => {
+                let (bytes, name) = builtin_model(cfg.builtin_model);
+                Some(onnx::OnnxModel::from_bytes(
+                    bytes,
+                    std::path::Path::new(name),
+                    cfg.threads,
+                )?)
+            }
             ScorerKind::Model => Some(onnx::OnnxModel::load_with_threads(
                 std::path::Path::new(&cfg.model_path),
                 cfg.threads,
@@ -159,11 +177,15 @@ impl Stage for InferStage {
         input: &CropTensor,
         out: &mut AffordanceMaps,
     ) -> Result<(), RejectReason> {
-        self.scorer.score(input, out)
+        self.scorer.score(input, out)?;
+        // The tensor travels with its maps: no consumer joins them back.
+        out.tensor.copy_from(input);
+        Ok(())
     }
 
     fn reject(&mut self, _h: &FrameHeader, _r: RejectReason, out: &mut AffordanceMaps) {
         out.map_count = 1;
         out.scorer = scorer_code(self.scorer.kind);
+        out.tensor.target_cells = 0;
     }
 }

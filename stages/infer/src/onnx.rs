@@ -62,8 +62,8 @@ impl OnnxModel {
 
     /// [`OnnxModel::load`] with `threads` for tract's matmuls.
     pub fn load_with_threads(path: &Path, threads: usize) -> Result<Self, PipelineError> {
-        let bytes =
-            std::fs::read(path).map_err(|e| startup(path, format!("cannot read the file: {e}")))?;
+        let bytes = dynamo_rt_config::files::read_bounded(path, MAX_MODEL_BYTES)
+            .map_err(|e| startup(path, format!("cannot read the file: {e}")))?;
         Self::from_bytes(&bytes, path, threads)
     }
 
@@ -166,8 +166,20 @@ impl OnnxModel {
         for _ in 0..2 {
             let input = Tensor::zero::<f32>(&want_in).map_err(|e| startup(path, e))?;
             let (state, exec) = (&mut m.state, m.executor.clone());
-            multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
+            let out = multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
                 .map_err(|e| startup(path, format!("warm-up run failed: {e}")))?;
+            let view = out[0]
+                .to_plain_array_view::<f32>()
+                .map_err(|e| startup(path, e))?;
+            let values = view
+                .as_slice()
+                .ok_or_else(|| startup(path, "non-contiguous output"))?;
+            if let Err(why) = check_outputs(values, maps) {
+                return Err(startup(
+                    path,
+                    format!("output '{}' on an empty input: {why}", m.output_name),
+                ));
+            }
         }
         Ok(m)
     }
@@ -195,13 +207,37 @@ impl OnnxModel {
             .to_plain_array_view::<f32>()
             .map_err(|_| RejectReason::InferenceFailed)?;
         let src = view.as_slice().ok_or(RejectReason::InferenceFailed)?;
-        if src.len() != maps * GRID_CELLS {
+        if src.len() != maps * GRID_CELLS || check_outputs(src, maps).is_err() {
             return Err(RejectReason::InferenceFailed);
         }
-        for (o, s) in out.maps[..maps * GRID_CELLS].iter_mut().zip(src) {
-            *o = if s.is_finite() { *s } else { 0.0 };
-        }
+        out.maps[..maps * GRID_CELLS].copy_from_slice(src);
         out.map_count = maps as u32;
         Ok(())
     }
+}
+
+/// Largest model file read, bytes (the reference Linformer is 12 MB).
+pub const MAX_MODEL_BYTES: u64 = 512 << 20;
+
+/// Tolerance of the affordance range check (a sigmoid's rounding).
+const AFFORDANCE_SLACK: f32 = 1e-3;
+
+/// A model's outputs must be finite, the affordance in [0, 1] and the roll and pitch maps
+/// within +-pi; a frame whose outputs are not is rejected (`inference_failed`), a model whose
+/// warm-up outputs are not fails at start-up.
+pub fn check_outputs(values: &[f32], maps: usize) -> Result<(), String> {
+    let (aff, angles) = values.split_at(GRID_CELLS.min(values.len()));
+    if let Some(v) = aff
+        .iter()
+        .find(|v| !(v.is_finite() && **v >= -AFFORDANCE_SLACK && **v <= 1.0 + AFFORDANCE_SLACK))
+    {
+        return Err(format!("affordance value {v} outside [0, 1]"));
+    }
+    if maps > 1 {
+        let limit = std::f32::consts::PI + 1e-3;
+        if let Some(v) = angles.iter().find(|v| !(v.is_finite() && v.abs() <= limit)) {
+            return Err(format!("roll/pitch value {v} outside +-pi radians"));
+        }
+    }
+    Ok(())
 }

@@ -6,7 +6,7 @@ use crate::{load_config, ConfigArgs};
 use anyhow::{anyhow, bail, Result};
 use clap::Args;
 use dynamo_capture::recording::{write_frame, FrameMeta, Recording};
-use dynamo_capture::PreparedFrame;
+use dynamo_capture::stream::{FrameStream, Next};
 use dynamo_pipeline::frames::{CameraFrame, FrameHeader};
 use dynamo_pipeline::rt::{now_ns, sleep_until_ns};
 use dynamo_pipeline::transport::Transport;
@@ -42,6 +42,9 @@ enum Pace {
     Hz(f64),
 }
 
+/// How long `dynamo replay` keeps its publisher after the last frame, ns.
+const LINGER_NS: u64 = 300_000_000;
+
 /// `dynamo replay`
 pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config).map_err(|e| anyhow!("invalid configuration: {e}"))?;
@@ -54,29 +57,10 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
         },
     };
     let rec = Recording::open(&a.dir, a.meta.overrides()?)?;
-    let mut frames = Vec::with_capacity(rec.len());
-    let mut times = Vec::with_capacity(rec.len());
-    for i in 0..rec.len() {
-        let f = rec.load(i)?;
-        times.push(f.meta.capture_time_ns);
-        frames.push(PreparedFrame::from_recorded(&f));
-    }
+    let len = rec.len() as u64;
+    // Streamed from disk: one frame decoded before the first is sent, a few ahead after.
+    let mut stream = FrameStream::open(rec, a.looping)?;
     let default_period = (1e9 / cfg.pipeline.camera_rate_hz) as u64;
-    let period = |i: usize| -> u64 {
-        match pace {
-            Pace::Max => 0,
-            Pace::Hz(hz) => (1e9 / hz) as u64,
-            Pace::Recorded => {
-                let n = times.len();
-                let (a, b) = (times[i % n], times[(i + 1) % n]);
-                if b > a && b - a < 1_000_000_000 {
-                    b - a
-                } else {
-                    default_period
-                }
-            }
-        }
-    };
     let stop = crate::launch::install_signal_flag()?;
     let transport = Transport::from_config(&cfg)?;
     let node = transport.node(&format!("dynamo_replay_{}", std::process::id()))?;
@@ -86,18 +70,38 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
     } else if a.looping {
         u64::MAX
     } else {
-        frames.len() as u64
+        len
     };
     let mut next = now_ns();
     let mut sent = 0u64;
+    let mut prev_time: Option<u64> = None;
     while sent < limit && !stop.load(Ordering::Relaxed) {
+        let f = match stream.next_frame()? {
+            Next::Frame(f) => f,
+            Next::End => break,
+        };
+        // The wait before this frame: the recorded gap to the previous one, or the rate.
+        let gap = match pace {
+            Pace::Max => 0,
+            Pace::Hz(hz) => (1e9 / hz) as u64,
+            Pace::Recorded => match prev_time {
+                Some(p) if f.capture_time_ns > p && f.capture_time_ns - p < 1_000_000_000 => {
+                    f.capture_time_ns - p
+                }
+                Some(_) => default_period,
+                None => 0,
+            },
+        };
+        prev_time = Some(f.capture_time_ns);
+        if sent > 0 {
+            next = next.max(now_ns().saturating_sub(gap)) + gap;
+        }
         while now_ns() < next && !stop.load(Ordering::Relaxed) {
             sleep_until_ns(next.min(now_ns() + 50_000_000));
         }
-        let i = (sent % frames.len() as u64) as usize;
         let t = now_ns();
         let mut s = publisher.loan()?;
-        frames[i].write_into(sent, t, s.payload_mut());
+        f.frame.write_into(sent, t, s.payload_mut());
         publisher.send(
             s,
             FrameHeader {
@@ -107,10 +111,12 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
             },
         )?;
         sent += 1;
-        next = next.max(t) + period(i);
-        if matches!(pace, Pace::Max) {
-            next = 0;
-        }
+    }
+    // iceoryx2 withdraws a publisher's samples when it closes: give the subscribers a moment
+    // to take the last ones (a one-frame replay would otherwise often deliver nothing).
+    let linger_until = now_ns() + LINGER_NS;
+    while now_ns() < linger_until && !stop.load(Ordering::Relaxed) {
+        sleep_until_ns(linger_until);
     }
     eprintln!(
         "replayed {sent} frame(s) from {} into {}",

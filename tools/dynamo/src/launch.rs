@@ -51,6 +51,21 @@ fn settings(cfg: &Config, id: StageId, intervals: Option<IntervalLink>) -> Stage
     }
 }
 
+/// What the stages check when they start, without starting them: the scorer (a model file
+/// is loaded and run once) and a replay recording (opened, its first frame read).
+pub fn startup_checks(cfg: &Config) -> Result<()> {
+    dynamo_infer::Scorer::new(&cfg.infer, &cfg.tool).context("stage infer")?;
+    if cfg.camera.source == CameraSource::Replay {
+        ReplaySource::open(
+            std::path::Path::new(&cfg.camera.replay_dir),
+            MetaOverrides::default(),
+            false,
+        )
+        .context("stage capture")?;
+    }
+    Ok(())
+}
+
 /// Run one stage on the calling thread until `stop` (or, for capture, `max_frames`).
 pub fn run_one_stage(
     cfg: &Config,
@@ -80,12 +95,12 @@ pub fn run_one_stage(
                 ))
             }
         },
-        StageId::Crop => run_stage(transport, &s, stop, ready, |_| Ok(CropStage::new(cfg.crop.clone()))),
+        StageId::Crop => run_stage(transport, &s, stop, ready, |_| Ok(CropStage::new(cfg.crop.clone(), cfg.robot.position_limits_rad()))),
         StageId::Infer => run_stage(transport, &s, stop, ready, |_| InferStage::new(&cfg.infer, &cfg.tool)),
-        StageId::Cluster => run_stage(transport, &s, stop, ready, |env| ClusterStage::new(env, &cfg.cluster, &cfg.infer, &cfg.tool)),
+        StageId::Cluster => run_stage(transport, &s, stop, ready, |_| Ok(ClusterStage::new(&cfg.cluster, &cfg.infer, &cfg.tool))),
         StageId::Reach => run_stage(transport, &s, stop, ready, |env| ReachStage::new(env, cfg)),
     };
-    outcome.map_err(|e| anyhow!("stage {}: {e}", id.name()))
+    outcome.with_context(|| format!("stage {}", id.name()))
 }
 
 /// `dynamo run`: every stage as a thread of this process; returns the run's report.
@@ -168,12 +183,11 @@ fn run_pipeline_inner(
     for id in order {
         let link = links.next();
         let (tx, rx) = channel();
-        // The capture stage stops first (its own flag), so frames in flight can drain.
-        let flag = if id == StageId::Capture {
-            &capture_stop
-        } else {
-            &stage_stop
-        };
+        // The first stage (capture, or crop when the camera is external) stops first, on
+        // its own flag, so frames in flight can drain.
+        let first = id == StageId::Capture
+            || (id == StageId::Crop && cfg.camera.source == CameraSource::External);
+        let flag = if first { &capture_stop } else { &stage_stop };
         let (cfg, transport, thread_stop) = (Arc::clone(&cfg), transport.clone(), Arc::clone(flag));
         let h = std::thread::Builder::new()
             .name(format!("dynamo-{}", id.name()))
@@ -222,6 +236,7 @@ fn run_pipeline_inner(
     let mut tally = DecisionTally::new(cfg.pipeline.end_to_end_budget_us);
     let frames_start = Instant::now();
     let capture_idx = handles.iter().position(|(id, _)| *id == StageId::Capture);
+    let external = cfg.camera.source == CameraSource::External;
     let mut capture_done_at: Option<Instant> = None;
     // Stopping (signal or --duration): the capture stops first, then the frames in flight
     // drain until no decision came for QUIESCENT, at most DRAIN_ON_STOP, so every produced
@@ -235,6 +250,9 @@ fn run_pipeline_inner(
             last_decision_at = Instant::now();
         }
         let capture_finished = capture_idx.is_none_or(|i| handles[i].1.is_finished());
+        // An external camera cannot be told to stop: `--frames N` ends the run after N
+        // decisions (the crop stage stops taking frames, those in flight drain).
+        let enough = external && max_frames > 0 && tally.decisions >= max_frames;
         if let Some(since) = draining_since {
             let quiet = last_decision_at.elapsed() >= QUIESCENT;
             if (capture_finished && quiet) || since.elapsed() >= DRAIN_ON_STOP {
@@ -242,7 +260,10 @@ fn run_pipeline_inner(
             }
             continue;
         }
-        if stop.load(Ordering::Relaxed) || run_for.is_some_and(|d| frames_start.elapsed() >= d) {
+        if stop.load(Ordering::Relaxed)
+            || enough
+            || run_for.is_some_and(|d| frames_start.elapsed() >= d)
+        {
             capture_stop.store(true, Ordering::Relaxed);
             draining_since = Some(Instant::now());
             continue;

@@ -198,10 +198,7 @@ fn apply_set(doc: &mut toml::Table, set: &str) -> Result<(), ConfigError> {
 pub fn load_config(args: &ConfigArgs) -> Result<Config, ConfigError> {
     let (text, origin) = match &args.config {
         Some(p) => (
-            std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
-                path: p.display().to_string(),
-                source,
-            })?,
+            dynamo_rt_config::read_config_text(p)?,
             p.display().to_string(),
         ),
         None => (String::new(), "built-in defaults".to_string()),
@@ -215,6 +212,7 @@ pub fn load_config(args: &ConfigArgs) -> Result<Config, ConfigError> {
     }
     let cfg = Config::from_table(doc, &origin)?;
     cfg.validate()?;
+    dynamo_pipeline::transport::check_names(&cfg)?;
     Ok(cfg)
 }
 
@@ -232,7 +230,19 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::FAILURE
+            // A stage that cannot start (a bad model, an unreadable recording) is bad input,
+            // like a bad configuration: exit 2; anything at run time exits 1.
+            let startup = e.chain().any(|c| {
+                matches!(
+                    c.downcast_ref::<dynamo_pipeline::PipelineError>(),
+                    Some(dynamo_pipeline::PipelineError::Startup(_))
+                )
+            });
+            if startup {
+                ExitCode::from(EXIT_CONFIG)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }
@@ -256,7 +266,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             } else {
                 print!("{}", report.table());
             }
-            Ok(if report.errors.is_empty() {
+            // A frame that is neither decided nor counted as dropped is a failure of the run.
+            let lost = report.frames.unaccounted.is_some_and(|u| u != 0);
+            if lost {
+                eprintln!(
+                    "error: {} frame(s) unaccounted for (produced - decided - dropped)",
+                    report.frames.unaccounted.unwrap_or(0)
+                );
+            }
+            Ok(if report.errors.is_empty() && !lost {
                 ExitCode::SUCCESS
             } else {
                 ExitCode::FAILURE
@@ -308,10 +326,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     sets: vec![],
                 };
                 match config_or_exit(&args) {
-                    Ok(_) => {
-                        println!("{}: ok", file.display());
-                        Ok(ExitCode::SUCCESS)
-                    }
+                    // Start-up's own checks too: the model, the recording.
+                    Ok(cfg) => match launch::startup_checks(&cfg) {
+                        Ok(()) => {
+                            println!("{}: ok", file.display());
+                            Ok(ExitCode::SUCCESS)
+                        }
+                        Err(e) => {
+                            eprintln!("error: {}: {e:#}", file.display());
+                            Ok(ExitCode::from(EXIT_CONFIG))
+                        }
+                    },
                     Err(code) => Ok(code),
                 }
             }

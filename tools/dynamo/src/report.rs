@@ -102,7 +102,9 @@ pub struct EndToEndRow {
 /// Frame accounting: every produced frame is decided or counted as dropped.
 #[derive(Debug, Serialize)]
 pub struct Accounting {
-    /// Frames the capture stage published (none with an external camera: its driver counts).
+    /// Frames the capture stage published; with an external camera, the frames the camera
+    /// service delivered to the crop stage plus those lost on it (sequence gaps). None only
+    /// when neither stage ran in this process.
     pub produced: Option<u64>,
     /// Decisions received.
     pub decided: u64,
@@ -110,6 +112,9 @@ pub struct Accounting {
     pub dropped: u64,
     /// produced - decided - dropped: frames unaccounted for (0 in a healthy run).
     pub unaccounted: Option<i64>,
+    /// Times the camera's sequence numbering restarted (a restarted driver or a second
+    /// publisher on the camera service); frames across a restart are still counted.
+    pub camera_restarts: u64,
 }
 
 /// The whole report.
@@ -152,14 +157,24 @@ impl RunReport {
         let mut e2e = None;
         let mut stages = Vec::new();
         let mut produced = None;
+        let mut delivered = None;
+        let mut camera_restarts = 0;
         let mut dropped = tally.monitor_drops;
         for o in &outcomes {
             let r = &o.report;
             warnings.extend(r.warnings.iter().cloned());
             if r.name == "capture" {
                 produced = Some(r.published);
+                // A source's failed loans are frames it never published.
+                dropped += r.loan_failures;
             }
-            dropped += r.drops + r.loan_failures;
+            if r.name == "crop" {
+                // What the camera service delivered, received or lost on the edge; a stage's
+                // failed loans are already among its input drops.
+                delivered = Some(r.published + r.drops);
+                camera_restarts = r.sequence_restarts;
+            }
+            dropped += r.drops;
             stages.push(StageRow {
                 name: r.name,
                 processing: r.processing.summary(),
@@ -185,10 +200,13 @@ impl RunReport {
             stages,
             end_to_end: e2e,
             frames: Accounting {
-                produced,
+                produced: produced.or(delivered),
                 decided: tally.decisions,
                 dropped,
-                unaccounted: produced.map(|p| p as i64 - tally.decisions as i64 - dropped as i64),
+                unaccounted: produced
+                    .or(delivered)
+                    .map(|p| p as i64 - tally.decisions as i64 - dropped as i64),
+                camera_restarts,
             },
             decisions: tally.by_status,
             rejects: tally.by_reason,
@@ -282,6 +300,12 @@ impl RunReport {
             f.dropped,
             opt(f.unaccounted)
         ));
+        if f.camera_restarts > 0 {
+            s.push_str(&format!(
+                "camera sequence restarted {} time(s): a restarted driver or a second publisher on the camera service\n",
+                f.camera_restarts
+            ));
+        }
         let list = |m: &BTreeMap<&str, u64>| {
             m.iter()
                 .map(|(k, v)| format!("{k} {v}"))
@@ -294,7 +318,7 @@ impl RunReport {
         }
         if self.mean_trajectory_s > 0.0 {
             s.push_str(&format!(
-                "mean trajectory to pre-grasp: {:.3} s\n",
+                "mean trajectory to the entry: {:.3} s\n",
                 self.mean_trajectory_s
             ));
         }

@@ -31,11 +31,21 @@ impl SimFileArgs {
         match &self.sim {
             None => Ok(SimConfig::default()),
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("reading {}", p.display()))?;
+                let text = dynamo_rt_config::files::read_text_bounded(p, 1 << 20)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
                 SimConfig::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
             }
         }
+    }
+}
+
+/// Most worker threads `--jobs` takes.
+pub const MAX_JOBS: usize = 256;
+
+fn parse_jobs(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (1..=MAX_JOBS).contains(&n) => Ok(n),
+        _ => Err(format!("{s:?}: expected a thread count in 1..={MAX_JOBS}")),
     }
 }
 
@@ -61,8 +71,8 @@ pub enum SimCommand {
 /// What every batch command (gen, eval) takes: threads, progress, configurations.
 #[derive(Args)]
 pub struct BatchArgs {
-    /// Worker threads (default: the CPUs this process may use).
-    #[arg(long)]
+    /// Worker threads, 1..=256 (default: the CPUs this process may use).
+    #[arg(long, value_parser = parse_jobs)]
     jobs: Option<usize>,
     /// No progress output.
     #[arg(long)]
@@ -122,8 +132,9 @@ pub struct EvalArgs {
     /// Grasps per scene and method.
     #[arg(long, default_value_t = 5)]
     grasps: usize,
-    /// Methods, comma-separated: centroid, seal, model.
-    #[arg(long, default_value = "centroid,seal")]
+    /// Methods, comma-separated: model (DYNAMO-GRASP), model-msr, model-no-penalty (the
+    /// thesis' ablations, built in), seal (the DexNet 3.0 stand-in), centroid.
+    #[arg(long, default_value = "model,model-msr,model-no-penalty,seal,centroid")]
     methods: String,
     /// First held-out seed (scene i: seed + i).
     #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
