@@ -216,14 +216,24 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
     assert_eq!(rows.len(), 4, "{csv}");
-    for row in &rows[1..] {
+    let first_rate: f64 = rows[1].split(',').nth(6).unwrap().parse().unwrap();
+    for (i, row) in rows[1..].iter().enumerate() {
         let f: Vec<&str> = row.split(',').collect();
         assert_eq!(f[4], "6", "3 scenes x 2 grasps: {row}");
         let rate: f64 = f[6].parse().unwrap();
         let successes: f64 = f[5].parse().unwrap();
         assert!((rate - successes / 6.0).abs() < 1e-6, "{row}");
+        // The paired difference against the first method is the difference of the means
+        // (same scenes); the first method has none.
+        if i == 0 {
+            assert_eq!((f[9], f[10]), ("", ""), "{row}");
+        } else {
+            let diff: f64 = f[9].parse().unwrap();
+            assert!((diff - (rate - first_rate)).abs() < 1e-5, "{row}");
+            assert!(f[10].parse::<f64>().unwrap() >= 0.0, "{row}");
+        }
         // Outcome counts add up to the picks.
-        let sum: u64 = f[9..].iter().map(|x| x.parse::<u64>().unwrap()).sum();
+        let sum: u64 = f[11..].iter().map(|x| x.parse::<u64>().unwrap()).sum();
         assert_eq!(sum, 6, "{row}");
     }
     let png = std::fs::read(out.join("eval.png")).unwrap();

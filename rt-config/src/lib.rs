@@ -476,6 +476,24 @@ pub struct ClusterConfig {
     pub max_candidates: usize,
     /// Candidates with a seal score below this are dropped (0 keeps all).
     pub min_seal_score: f32,
+    /// How candidates are taken from the `seal` scorer's map: `best-first` (DexNet 3.0's
+    /// policy: grasps ranked by predicted quality, best first) or `clusters` (the DYNAMO-GRASP
+    /// post-processing the model's maps always get).
+    pub seal_selection: Selection,
+    /// `best-first`: a cell closer than this (grid cells) to a better one already taken is
+    /// skipped (7 cells = 8 mm in the 0.30 m window, the candidate grid's spacing).
+    pub best_first_separation_cells: f32,
+}
+
+/// How the cluster stage turns a map into ranked grasp cells.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// The original DYNAMO-GRASP rule: argmax below `argmax_below`, else DBSCAN clusters of
+    /// the cells at or above `threshold`, ranked by mean score.
+    Clusters,
+    /// Cells ranked by score, best first, at least `best_first_separation_cells` apart.
+    BestFirst,
 }
 
 impl Default for ClusterConfig {
@@ -487,6 +505,8 @@ impl Default for ClusterConfig {
             min_samples: 5,
             max_candidates: 8,
             min_seal_score: 0.0,
+            seal_selection: Selection::BestFirst,
+            best_first_separation_cells: 7.0,
         }
     }
 }
@@ -826,6 +846,13 @@ impl Config {
                 "cluster.min_seal_score",
                 k.min_seal_score,
                 "must be in [0, 1]",
+            ));
+        }
+        if !(k.best_first_separation_cells >= 0.0 && k.best_first_separation_cells <= 64.0) {
+            return Err(invalid(
+                "cluster.best_first_separation_cells",
+                k.best_first_separation_cells,
+                "must be in [0, 64] grid cells",
             ));
         }
         let r = &self.reach;

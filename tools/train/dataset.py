@@ -17,11 +17,21 @@ import torch.nn.functional as F
 UNLABELLED = -100.0
 
 
-def load(dataset_dir: Path, limit: int | None = None):
-    """Inputs (N, 4, 256, 256) float32, labels (N, 256, 256) float32, manifest entries."""
+LABELS = ("penalty", "no-penalty")
+
+
+def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty"):
+    """Inputs (N, 4, 256, 256) float32, labels (N, 256, 256) float32, manifest entries.
+
+    `labels`: "penalty" reads the dataset's label maps (a success scores 1 - p_move by the
+    original's rule); "no-penalty" rebuilds them from the manifest's grasps with every success
+    scored 1 (the thesis' "Dyn w/o PEN" ablation).
+    """
+    if labels not in LABELS:
+        raise ValueError(f"labels {labels!r}: expected one of {LABELS}")
     dataset_dir = Path(dataset_dir)
     manifest = json.loads((dataset_dir / "manifest.json").read_text())
-    if manifest.get("format") != "dynamo-sim-dataset/1":
+    if manifest.get("format") != "dynamo-sim-dataset/2":
         raise ValueError(f"{dataset_dir}/manifest.json: format {manifest.get('format')!r}")
     entries = manifest["entries"][:limit] if limit else manifest["entries"]
     n = len(entries)
@@ -33,6 +43,11 @@ def load(dataset_dir: Path, limit: int | None = None):
         if xi.shape != (4, 256, 256) or yi.shape != (256, 256):
             raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}")
         x[i] = xi
+        if labels == "no-penalty":
+            yi = np.full((256, 256), UNLABELLED, np.float32)
+            for g in e["grasps"]:
+                r, c = g["cell"]
+                yi[r, c] = 1.0 if g["outcome"] == "success" else 0.0
         y[i] = yi
     return x, y, manifest, entries
 

@@ -3,16 +3,26 @@
     python tools/train/train.py --data data/train2000 --arch fast --width 12 --epochs 20 \
         --out runs/fast12 [--export models/dynamo_grasp_fast.onnx]
 
-Loss: the thesis' L_Ymax, the mean squared error over the `--top-k` (15) labelled pixels the
-network currently scores highest, per sample; `--all-weight` adds that fraction of the MSE
-over every labelled pixel (0 = pure L_Ymax). Seeds are fixed (`--seed`); PyTorch runs
-deterministically on the CPU. After training: ONNX export, onnxruntime-vs-PyTorch and
-tract-vs-PyTorch agreement on held-out samples (tract through `dynamo model run`), and a
-metrics.json with the curve, timings and the checks.
+Loss (`--loss`): `lymax`, the thesis' L_Ymax, the mean squared error over the `--top-k` (15)
+labelled pixels the network currently scores highest, per sample, plus `--all-weight` times
+the MSE over every labelled pixel (0 = pure L_Ymax); `mse`, the plain MSE over every labelled
+pixel (the thesis' "Dyn w/ MSR" ablation). Labels (`--labels`): `penalty`, the dataset's
+(a success scores 1 - p_move); `no-penalty`, every success 1 ("Dyn w/o PEN").
+
+Seeds are fixed (`--seed`); PyTorch runs deterministically on the CPU. Data-parallel on
+several GPUs or hosts with torchrun (each rank trains on its share of every batch, gradients
+averaged; rank 0 validates and exports):
+
+    torchrun --nproc-per-node 4 tools/train/train.py --device cuda --data ... --out ...
+
+After training: ONNX export, onnxruntime-vs-PyTorch and tract-vs-PyTorch agreement on
+held-out samples (tract through `dynamo model run`), and a metrics.json with the curve,
+timings and the checks.
 """
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -46,6 +56,15 @@ def l_ymax(pred: torch.Tensor, label: torch.Tensor, top_k: int, all_weight: floa
     return loss
 
 
+def mse_all(pred: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """Plain MSE over every labelled pixel (the MSR ablation)."""
+    p = pred.flatten(1)
+    y = label.flatten(1)
+    labelled = y != dataset.UNLABELLED
+    err = ((p - torch.where(labelled, y, torch.zeros_like(y))) ** 2) * labelled
+    return err.sum() / labelled.sum().clamp(min=1)
+
+
 def pick_quality(pred: np.ndarray, label: np.ndarray) -> float:
     """Mean label of the best-scored labelled pixel per sample (what a top-1 pick earns)."""
     vals = []
@@ -56,12 +75,12 @@ def pick_quality(pred: np.ndarray, label: np.ndarray) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def predict(model, x: np.ndarray, batch: int = 16) -> np.ndarray:
+def predict(model, x: np.ndarray, batch: int = 16, device: str = "cpu") -> np.ndarray:
     model.eval()
     out = []
     with torch.no_grad():
         for i in range(0, len(x), batch):
-            out.append(model(torch.from_numpy(x[i : i + batch])).numpy())
+            out.append(model(torch.from_numpy(x[i : i + batch]).to(device)).cpu().numpy())
     return np.concatenate(out)
 
 
@@ -101,6 +120,9 @@ def main() -> int:
     ap.add_argument("--step", type=int, default=4, help="StepLR period, epochs")
     ap.add_argument("--top-k", type=int, default=15)
     ap.add_argument("--all-weight", type=float, default=0.25)
+    ap.add_argument("--loss", default="lymax", choices=["lymax", "mse"])
+    ap.add_argument("--labels", default="penalty", choices=list(dataset.LABELS))
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (one GPU per torchrun rank)")
     ap.add_argument("--val-fraction", type=float, default=0.05)
     ap.add_argument("--limit", type=int, help="use only the first N scenes")
     ap.add_argument("--seed", type=int, default=0)
@@ -110,6 +132,20 @@ def main() -> int:
     ap.add_argument("--dynamo", type=Path, default=Path("target/release/dynamo"))
     args = ap.parse_args()
 
+    # torchrun sets these; a plain run is rank 0 of 1.
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = args.device
+    if world > 1:
+        import torch.distributed as dist
+
+        backend = "nccl" if device == "cuda" else "gloo"
+        dist.init_process_group(backend)
+        if device == "cuda":
+            local = int(os.environ.get("LOCAL_RANK", "0"))
+            torch.cuda.set_device(local)
+            device = f"cuda:{local}"
+    lead = rank == 0
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     torch.use_deterministic_algorithms(True)
@@ -118,11 +154,24 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.time()
-    x, y, manifest, entries = dataset.load(args.data, args.limit)
+    x, y, manifest, entries = dataset.load(args.data, args.limit, args.labels)
     tr, va = dataset.split(len(x), args.val_fraction)
-    print(f"{len(x)} scenes ({len(tr)} train, {len(va)} val), loaded in {time.time() - t0:.0f} s", flush=True)
+    if lead:
+        print(f"{len(x)} scenes ({len(tr)} train, {len(va)} val), labels {args.labels}, loss {args.loss}, "
+              f"{world} rank(s), loaded in {time.time() - t0:.0f} s", flush=True)
 
-    model = models.build(args.arch, args.width)
+    model = models.build(args.arch, args.width).to(device)
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[torch.device(device).index] if "cuda" in device else None)
+
+    def objective(pred, label):
+        if args.loss == "mse":
+            return mse_all(pred, label)
+        return l_ymax(pred, label, args.top_k, args.all_weight)
+
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.step, gamma=args.gamma)
     gen = torch.Generator().manual_seed(args.seed)
@@ -135,24 +184,39 @@ def main() -> int:
         total, batches = 0.0, 0
         e0 = time.time()
         for i in range(0, len(perm), args.batch):
+            # Every rank draws the same augmentation of the whole batch, then trains on its
+            # share of it: the ranks together see what one process would.
             idx = perm[i : i + args.batch]
             xb, yb = dataset.augment(xt[idx], yt[idx], gen)
-            loss = l_ymax(model(xb), yb, args.top_k, args.all_weight)
+            if len(idx) < world:
+                continue  # every rank skips it alike: a rank without samples would stall DDP
+            xb, yb = xb[rank::world].to(device), yb[rank::world].to(device)
+            loss = objective(net(xb), yb)
             opt.zero_grad()
             loss.backward()
             opt.step()
             total += loss.item()
             batches += 1
         sched.step()
-        pv = predict(model, x[va])
+        if not lead:
+            continue
+        pv = predict(model, x[va], device=device)
         with torch.no_grad():
             val_loss = float(l_ymax(torch.from_numpy(pv), yt[va], args.top_k, 0.0))
         q = pick_quality(pv, y[va])
-        curve.append({"epoch": epoch + 1, "train_loss": total / batches, "val_l_ymax": val_loss,
+        curve.append({"epoch": epoch + 1, "train_loss": total / max(batches, 1), "val_l_ymax": val_loss,
                       "val_pick_quality": q, "epoch_s": time.time() - e0})
-        print(f"epoch {epoch + 1}/{args.epochs} train {total / batches:.4f} val L_Ymax {val_loss:.4f} "
+        print(f"epoch {epoch + 1}/{args.epochs} train {total / max(batches, 1):.4f} val L_Ymax {val_loss:.4f} "
               f"val top-1 pick label {q:.3f} ({time.time() - e0:.0f} s)", flush=True)
     train_s = time.time() - train_start
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+        if not lead:
+            dist.destroy_process_group()
+            return 0
+    model = model.cpu()
 
     # Baselines on the same validation scenes: the seal scorer's best labelled cell, and the
     # best and mean labels (what an oracle and a random labelled pick would earn).
@@ -166,7 +230,8 @@ def main() -> int:
     weights = args.out / "weights.pt"
     torch.save(model.state_dict(), weights)
     report = {
-        "arch": args.arch, "width": args.width, "args": {k: str(v) for k, v in vars(args).items()},
+        "arch": args.arch, "width": args.width, "loss": args.loss, "labels": args.labels, "ranks": world,
+        "args": {k: str(v) for k, v in vars(args).items()},
         "parameters": sum(p.numel() for p in model.parameters()), "macs": models.macs(model),
         "scenes": len(x), "train_scenes": len(tr), "val_scenes": len(va),
         "dataset_seed_range": manifest["seed_range"], "train_seconds": train_s,

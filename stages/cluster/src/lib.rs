@@ -16,6 +16,12 @@
 //!
 //! A map whose maximum is 0 on the target yields no candidate (the original would return an
 //! arbitrary pixel).
+//!
+//! The `seal` scorer's maps (the DexNet 3.0 stand-in) are ranked as DexNet 3.0's policy ranks
+//! its grasps instead (`cluster.seal_selection = "best-first"`, the default): every target
+//! cell by score, best first, skipping cells within `best_first_separation_cells` of one
+//! already taken. The DBSCAN rule is DYNAMO-GRASP's post-processing of its own map; applied
+//! to a seal map, whose flat faces score ~1 everywhere, it yields one candidate per face.
 
 pub mod dbscan;
 
@@ -24,10 +30,24 @@ use dynamo_crop::normals::normal_at;
 use dynamo_infer::seal::{seal_score, SealParams};
 use dynamo_pipeline::frames::*;
 use dynamo_pipeline::runtime::Stage;
-use dynamo_rt_config::{ClusterConfig, InferConfig, ToolConfig};
+use dynamo_rt_config::{ClusterConfig, InferConfig, Scorer as ScorerKind, Selection, ToolConfig};
+
+/// Most picks the best-first ranking returns (the candidates edge holds 16; the evaluation
+/// ranks 32 before its reach filter).
+pub const BEST_FIRST_PICKS: usize = 64;
 
 /// How far (cells) to look for a valid target cell when a candidate falls on a hole.
 const HOLE_SEARCH_CELLS: i32 = 6;
+
+/// The selection a map of the scorer with wire code `scorer` ([`AffordanceMaps::scorer`])
+/// gets: `cluster.seal_selection` for the seal scorer, the DYNAMO-GRASP clusters otherwise.
+pub fn selection_for(cfg: &ClusterConfig, scorer: u32) -> Selection {
+    if scorer == dynamo_infer::scorer_code(ScorerKind::Seal) {
+        cfg.seal_selection
+    } else {
+        Selection::Clusters
+    }
+}
 
 /// One ranked cluster before geometry.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,6 +71,7 @@ pub struct Selector {
     masked: Vec<f32>,
     selected: Vec<bool>,
     sums: Vec<(f64, f64, f64, u32)>,
+    order: Vec<(f32, u32)>,
     picks: Vec<RankedPick>,
 }
 
@@ -63,8 +84,58 @@ impl Selector {
             masked: vec![0.0; GRID_CELLS],
             selected: vec![false; GRID_CELLS],
             sums: Vec::with_capacity(GRID_CELLS),
+            order: Vec::with_capacity(GRID_CELLS),
             picks: Vec::with_capacity(GRID_CELLS),
         }
+    }
+
+    /// Rank with `selection` ([`Selector::rank`] or [`Selector::rank_best_first`]).
+    pub fn rank_with(&mut self, selection: Selection, map: &[f32], mask: &[f32]) -> &[RankedPick] {
+        match selection {
+            Selection::Clusters => self.rank(map, mask),
+            Selection::BestFirst => self.rank_best_first(map, mask),
+        }
+    }
+
+    /// Rank target cells by score, best first (ties: row-major order), each at least
+    /// `best_first_separation_cells` from every better cell taken; at most
+    /// [`BEST_FIRST_PICKS`]. Cells scoring 0 are never taken.
+    pub fn rank_best_first(&mut self, map: &[f32], mask: &[f32]) -> &[RankedPick] {
+        self.picks.clear();
+        self.order.clear();
+        for d in self.dbscan.labels.iter_mut() {
+            *d = dbscan::UNSELECTED;
+        }
+        for i in 0..GRID_CELLS {
+            let v = map[i] * mask[i];
+            if v.is_finite() && v > 0.0 {
+                self.order.push((v, i as u32));
+            }
+        }
+        self.order
+            .sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let sep2 = self.cfg.best_first_separation_cells.powi(2);
+        for &(v, i) in &self.order {
+            if self.picks.len() >= BEST_FIRST_PICKS {
+                break;
+            }
+            let (row, col) = (i as usize / GRID, i as usize % GRID);
+            let far = self.picks.iter().all(|p| {
+                let (dr, dc) = (p.row as f32 - row as f32, p.col as f32 - col as f32);
+                dr * dr + dc * dc >= sep2
+            });
+            if far {
+                let label = self.picks.len() as u32;
+                self.picks.push(RankedPick {
+                    row,
+                    col,
+                    score: v,
+                    size: 1,
+                    label,
+                });
+            }
+        }
+        &self.picks
     }
 
     /// DBSCAN labels of the last run (per cell; see [`dbscan`] for the codes).
@@ -263,7 +334,11 @@ impl Stage for ClusterStage {
         let t = &input.tensor;
         out.joint_positions_rad = t.joint_positions_rad;
         out.target_id = t.target_id;
-        let picks = self.selector.rank(input.affordance(), t.channel(3));
+        let picks = self.selector.rank_with(
+            selection_for(&self.cfg, input.scorer),
+            input.affordance(),
+            t.channel(3),
+        );
         out.count = candidates_from_picks(
             t,
             picks,

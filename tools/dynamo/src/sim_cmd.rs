@@ -496,7 +496,10 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     )?;
     let bars: Vec<(String, f64, f64)> = rows
         .iter()
-        .map(|r| (r.name.to_string(), r.success_rate, r.std_across_scenes))
+        .map(|r| {
+            let ci95 = 1.96 * r.std_across_scenes / (plan.scenes.max(1) as f64).sqrt();
+            (r.name.to_string(), r.success_rate, ci95)
+        })
         .collect();
     dynamo_sim::raster::bar_chart(
         &format!("{} held-out scenes x {} grasps", plan.scenes, plan.grasps),

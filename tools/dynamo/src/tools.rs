@@ -669,7 +669,10 @@ pub fn score(a: ScoreArgs) -> Result<ExitCode> {
         .score(&t, &mut maps)
         .map_err(|r| anyhow!("scoring failed: {}", r.name()))?;
     let mut sel = Selector::new(&cfg.cluster);
-    let picks = sel.rank(maps.affordance(), t.channel(3)).to_vec();
+    let selection = dynamo_cluster::selection_for(&cfg.cluster, maps.scorer);
+    let picks = sel
+        .rank_with(selection, maps.affordance(), t.channel(3))
+        .to_vec();
     let mut cands = [GraspCandidate::default(); MAX_CANDIDATES];
     let n = candidates_from_picks(
         &t,

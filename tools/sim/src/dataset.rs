@@ -32,7 +32,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Format tag in every manifest.
-pub const FORMAT: &str = "dynamo-sim-dataset/1";
+pub const FORMAT: &str = "dynamo-sim-dataset/2";
 
 /// Shard `index` of `count`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -90,6 +90,7 @@ pub struct GenPlan {
 #[derive(Serialize)]
 struct ObjectEntry {
     id: u8,
+    name: &'static str,
     shape: &'static str,
     /// Full extents (cuboid x, y, z) or (radius, height), metres.
     size_m: Vec<f32>,
@@ -147,6 +148,7 @@ fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp], counts: &[u
             };
             ObjectEntry {
                 id: o.id,
+                name: o.name,
                 shape,
                 size_m,
                 position_m: o.position.to_array(),
@@ -308,6 +310,8 @@ pub fn generate(
         "shard": [plan.shard.index, plan.shard.count],
         "sim": sim,
         "crop": cfg.crop,
+        "cell": cfg.cell,
+        "tool": cfg.tool,
         "camera": cfg.camera,
         "infer": cfg.infer,
         "reach": cfg.reach,
@@ -364,7 +368,9 @@ pub fn merge(dir: &Path) -> Result<(usize, usize), String> {
     shards.sort_by_key(|s| s.0);
     let count = shards[0].1;
     let reference = &shards[0].2;
-    for key in ["seed", "scenes", "sim", "crop", "camera", "infer", "reach"] {
+    for key in [
+        "seed", "scenes", "sim", "crop", "cell", "tool", "camera", "infer", "reach",
+    ] {
         for (i, _, v) in &shards {
             if v[key] != reference[key] {
                 return Err(format!(

@@ -23,13 +23,13 @@ use crate::config::SimConfig;
 use crate::episode::{command_of, prepare, reachable, Episode};
 use crate::grasp::{execute, GraspResult, GraspRig, Outcome};
 use crate::label::{attempt_seed, outcome_counts};
-use dynamo_cluster::{candidates_from_picks, Selector};
+use dynamo_cluster::{candidates_from_picks, selection_for, Selector};
 use dynamo_crop::CropScratch;
 use dynamo_infer::seal::SealParams;
 use dynamo_infer::Scorer;
 use dynamo_pipeline::frames::{boxed_zeroed, AffordanceMaps, GraspCandidate, GRID_CELLS};
 use dynamo_reach::planner::ReachPlanner;
-use dynamo_rt_config::{Config, Scorer as ScorerKind};
+use dynamo_rt_config::{BuiltinModel, Config, Scorer as ScorerKind};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Candidates ranked per scene before the reach filter.
@@ -40,30 +40,52 @@ const RANKED_CANDIDATES: usize = 32;
 pub struct Method {
     /// Its scorer.
     pub kind: ScorerKind,
+    /// For `model-msr` and `model-no-penalty`: the built-in ablation model. `model` runs
+    /// `infer.model_path` or `infer.builtin_model`.
+    pub builtin: Option<BuiltinModel>,
 }
 
+/// The method names `--methods` takes, in the thesis' Table 3.4 order.
+pub const METHOD_NAMES: [&str; 5] = ["model", "model-msr", "model-no-penalty", "seal", "centroid"];
+
 impl Method {
-    /// Parse `centroid`, `seal` or `model`.
+    /// Parse a method name ([`METHOD_NAMES`]).
     pub fn parse(s: &str) -> Result<Self, String> {
-        let kind = match s.trim() {
-            "centroid" => ScorerKind::Centroid,
-            "seal" => ScorerKind::Seal,
-            "model" => ScorerKind::Model,
+        let (kind, builtin) = match s.trim() {
+            "centroid" => (ScorerKind::Centroid, None),
+            "seal" => (ScorerKind::Seal, None),
+            "model" => (ScorerKind::Model, None),
+            "model-msr" => (ScorerKind::Model, Some(BuiltinModel::DynamoGraspMsr)),
+            "model-no-penalty" => (ScorerKind::Model, Some(BuiltinModel::DynamoGraspNoPenalty)),
             other => {
                 return Err(format!(
-                    "--methods: unknown method {other:?} (expected centroid, seal, model)"
+                    "--methods: unknown method {other:?} (expected {})",
+                    METHOD_NAMES.join(", ")
                 ))
             }
         };
-        Ok(Self { kind })
+        Ok(Self { kind, builtin })
     }
 
-    /// Name in tables.
+    /// Name in tables and files.
     pub fn name(&self) -> &'static str {
-        match self.kind {
-            ScorerKind::Centroid => "centroid",
-            ScorerKind::Seal => "seal",
-            ScorerKind::Model => "model",
+        match (self.kind, self.builtin) {
+            (ScorerKind::Centroid, _) => "centroid",
+            (ScorerKind::Seal, _) => "seal",
+            (ScorerKind::Model, Some(BuiltinModel::DynamoGraspMsr)) => "model-msr",
+            (ScorerKind::Model, Some(BuiltinModel::DynamoGraspNoPenalty)) => "model-no-penalty",
+            (ScorerKind::Model, _) => "model",
+        }
+    }
+
+    /// What the method is, for the table (the thesis' column names).
+    pub fn description(&self) -> &'static str {
+        match self.name() {
+            "model" => "DYNAMO-GRASP (Dyn(Full): L_Ymax, p_move penalty)",
+            "model-msr" => "Dyn w/ MSR (plain MSE loss)",
+            "model-no-penalty" => "Dyn w/o PEN (labels without p_move)",
+            "seal" => "DexNet 3.0 stand-in: analytic seal x gravity wrench, not GQ-CNN 3.0",
+            _ => "Centroid",
         }
     }
 }
@@ -147,6 +169,8 @@ pub struct SceneEval {
 pub struct MethodSummary {
     /// Method name.
     pub name: &'static str,
+    /// What it is (the thesis' column).
+    pub description: &'static str,
     /// Mean scene success rate.
     pub success_rate: f64,
     /// Standard deviation of the scene success rate across scenes (n - 1).
@@ -159,6 +183,22 @@ pub struct MethodSummary {
     pub outcomes: [u64; 8],
     /// Scenes with no reachable candidate.
     pub scenes_without_reachable: usize,
+    /// Against the plan's first method on the same scenes: the mean per-scene difference of
+    /// success rates and the half-width of its 95 % confidence interval (paired, normal
+    /// approximation: 1.96 sd / sqrt(n)). None for the first method itself.
+    pub paired_vs_first: Option<(f64, f64)>,
+}
+
+/// Mean and 95 % confidence half-width of the per-scene differences `a - b`.
+fn paired_difference(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+    let n = d.len() as f64;
+    let mean = d.iter().sum::<f64>() / n;
+    if d.len() < 2 {
+        return (mean, f64::NAN);
+    }
+    let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, 1.96 * (var / n).sqrt())
 }
 
 struct MethodState {
@@ -172,6 +212,10 @@ fn method_states(cfg: &Config, methods: &[Method]) -> Result<Vec<MethodState>, S
         .map(|m| {
             let mut infer = cfg.infer.clone();
             infer.scorer = m.kind;
+            if let Some(b) = m.builtin {
+                infer.builtin_model = b;
+                infer.model_path.clear();
+            }
             Ok(MethodState {
                 scorer: Scorer::new(&infer, &cfg.tool)
                     .map_err(|e| format!("method {}: {e}", m.name()))?,
@@ -195,7 +239,8 @@ pub fn ranked_candidates(
     }
     let t = &*ep.tensor;
     let mask = &t.data[3 * GRID_CELLS..4 * GRID_CELLS];
-    let picks = selector.rank(&maps.maps[..GRID_CELLS], mask);
+    let selection = selection_for(&cfg.cluster, maps.scorer);
+    let picks = selector.rank_with(selection, &maps.maps[..GRID_CELLS], mask);
     let mut cluster = cfg.cluster.clone();
     cluster.max_candidates = out.len();
     candidates_from_picks(
@@ -357,14 +402,18 @@ pub fn evaluate(
 
 /// Per-method summary of an evaluation.
 pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
+    let rates_of = |m: usize| -> Vec<f64> {
+        scenes
+            .iter()
+            .map(|s| s.methods[m].successes as f64 / plan.grasps as f64)
+            .collect()
+    };
+    let first = rates_of(0);
     plan.methods
         .iter()
         .enumerate()
         .map(|(m, method)| {
-            let rates: Vec<f64> = scenes
-                .iter()
-                .map(|s| s.methods[m].successes as f64 / plan.grasps as f64)
-                .collect();
+            let rates = rates_of(m);
             let n = rates.len() as f64;
             let mean = rates.iter().sum::<f64>() / n;
             let var = if rates.len() > 1 {
@@ -375,6 +424,7 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
             let outcomes = outcome_counts(scenes.iter().flat_map(|s| &s.methods[m].attempts));
             MethodSummary {
                 name: method.name(),
+                description: method.description(),
                 success_rate: mean,
                 std_across_scenes: var.sqrt(),
                 picks: scenes.len() * plan.grasps,
@@ -384,6 +434,7 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
                     .iter()
                     .filter(|s| s.methods[m].reachable == 0)
                     .count(),
+                paired_vs_first: (m > 0).then(|| paired_difference(&rates, &first)),
             }
         })
         .collect()
@@ -398,22 +449,29 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
         plan.seed + plan.scenes as u64,
         plan.grasps
     );
-    s.push_str(
-        "| method | success | std across scenes | picks | successes | no reachable candidate |",
-    );
+    let first = rows.first().map_or("", |r| r.name);
+    s.push_str(&format!(
+        "| method | what | success | vs {first} (paired, 95 % CI) | std across scenes | picks | successes | no reachable candidate |"
+    ));
     for o in &Outcome::ALL[1..] {
         s.push_str(&format!(" {} |", o.name()));
     }
-    s.push_str("\n|---|---:|---:|---:|---:|---:|");
+    s.push_str("\n|---|---|---:|---:|---:|---:|---:|---:|");
     for _ in &Outcome::ALL[1..] {
         s.push_str("---:|");
     }
     s.push('\n');
     for r in rows {
+        let paired = match r.paired_vs_first {
+            Some((d, h)) => format!("{:+.2} ± {:.2} pt", 100.0 * d, 100.0 * h),
+            None => "-".to_string(),
+        };
         s.push_str(&format!(
-            "| {} | {:.2} % | {:.2} % | {} | {} | {} scenes |",
+            "| {} | {} | {:.2} % | {} | {:.2} % | {} | {} | {} scenes |",
             r.name,
+            r.description,
             100.0 * r.success_rate,
+            paired,
             100.0 * r.std_across_scenes,
             r.picks,
             r.successes,
@@ -430,7 +488,7 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
 /// The CSV (one row per method).
 pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
     let mut s = String::from(
-        "method,scenes,grasps_per_scene,first_seed,picks,successes,success_rate,std_across_scenes,scenes_without_reachable",
+        "method,scenes,grasps_per_scene,first_seed,picks,successes,success_rate,std_across_scenes,scenes_without_reachable,diff_vs_first,diff_vs_first_ci95",
     );
     for o in &Outcome::ALL {
         s.push_str(&format!(",{}", o.name()));
@@ -438,7 +496,7 @@ pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
     s.push('\n');
     for r in rows {
         s.push_str(&format!(
-            "{},{},{},{},{},{},{:.6},{:.6},{}",
+            "{},{},{},{},{},{},{:.6},{:.6},{},{},{}",
             r.name,
             plan.scenes,
             plan.grasps,
@@ -447,7 +505,11 @@ pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
             r.successes,
             r.success_rate,
             r.std_across_scenes,
-            r.scenes_without_reachable
+            r.scenes_without_reachable,
+            r.paired_vs_first
+                .map_or(String::new(), |(d, _)| format!("{d:.6}")),
+            r.paired_vs_first
+                .map_or(String::new(), |(_, h)| format!("{h:.6}")),
         ));
         for n in r.outcomes {
             s.push_str(&format!(",{n}"));
@@ -494,4 +556,20 @@ pub fn scenes_csv(plan: &EvalPlan, scenes: &[SceneEval]) -> String {
         s.push('\n');
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paired_difference_is_the_mean_difference_with_its_normal_interval() {
+        // Differences 0.2, 0.4, 0.0, 0.2: mean 0.2, sd sqrt(0.08 / 3).
+        let (d, h) = paired_difference(&[0.4, 0.6, 0.2, 0.4], &[0.2, 0.2, 0.2, 0.2]);
+        assert!((d - 0.2).abs() < 1e-12, "{d}");
+        let expected = 1.96 * ((0.08f64 / 3.0) / 4.0).sqrt();
+        assert!((h - expected).abs() < 1e-12, "{h} vs {expected}");
+        // Identical methods differ by exactly nothing.
+        assert_eq!(paired_difference(&[0.2, 0.8], &[0.2, 0.8]), (0.0, 0.0));
+    }
 }

@@ -194,11 +194,16 @@ impl Canvas {
 }
 
 /// A bar chart with error bars: one bar per (label, value, error), values in [0, 1] shown as
-/// percentages.
+/// percentages, `error` the half-width of the 95 % confidence interval of the mean. The chart
+/// widens with the number of bars so labels never overlap.
 pub fn bar_chart(title: &str, bars: &[(String, f64, f64)], path: &Path) -> Result<(), String> {
-    let (w, h) = (640usize, 420usize);
-    let mut c = Canvas::new(w, h);
     let (left, right, top, bottom) = (70i64, 20i64, 50i64, 60i64);
+    let longest = bars.iter().map(|b| b.0.chars().count()).max().unwrap_or(1) as i64;
+    // Each bar's slot holds its label at scale 2 (12 px a character) with a margin.
+    let slot = (longest * 12 + 16).max(110);
+    let w = (left + right + slot * bars.len().max(1) as i64).max(640) as usize;
+    let h = 420usize;
+    let mut c = Canvas::new(w, h);
     let plot_h = h as i64 - top - bottom;
     let plot_w = w as i64 - left - right;
     c.text(left, 15, title, BLACK, 2);
@@ -216,8 +221,7 @@ pub fn bar_chart(title: &str, bars: &[(String, f64, f64)], path: &Path) -> Resul
     }
     c.line(left, top, left, top + plot_h, BLACK, 1);
     c.line(left, top + plot_h, left + plot_w, top + plot_h, BLACK, 1);
-    let n = bars.len().max(1) as i64;
-    let slot = plot_w / n;
+    let slot = plot_w / bars.len().max(1) as i64;
     for (i, (label, value, err)) in bars.iter().enumerate() {
         let x0 = left + slot * i as i64 + slot / 4;
         let x1 = x0 + slot / 2;
@@ -228,11 +232,11 @@ pub fn bar_chart(title: &str, bars: &[(String, f64, f64)], path: &Path) -> Resul
         c.line(xm, ylo, xm, yhi, BLACK, 2);
         c.line(xm - 8, ylo, xm + 8, ylo, BLACK, 2);
         c.line(xm - 8, yhi, xm + 8, yhi, BLACK, 2);
-        // The value left of the whisker, just above the bar.
+        // The value centred above the whisker's top.
         let v = format!("{:.1}%", 100.0 * value);
         c.text(
-            xm - 8 - Canvas::text_width(&v, 2),
-            y(*value) - 18,
+            xm - Canvas::text_width(&v, 2) / 2,
+            (yhi - 20).max(top - 16),
             &v,
             BLACK,
             2,
@@ -248,7 +252,7 @@ pub fn bar_chart(title: &str, bars: &[(String, f64, f64)], path: &Path) -> Resul
     c.text(
         left,
         h as i64 - 22,
-        "bars: mean scene success rate; whiskers: +-1 std across scenes",
+        "bars: mean scene success rate; whiskers: 95% confidence interval of the mean",
         BLACK,
         1,
     );
