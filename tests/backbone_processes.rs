@@ -1,11 +1,12 @@
-//! The stages as separate processes over the same services: a stage killed with SIGKILL
-//! mid-run is restarted and the pipeline resumes; after shutdown no iceoryx2 files of the run
-//! remain.
+//! The stages as separate processes over the same services: each stage, capture included,
+//! killed with SIGKILL mid-run and restarted; the pipeline resumes on fresh frames without a
+//! reject; after shutdown no iceoryx2 files of the run remain.
 
 mod common;
 
 use common::*;
-use dynamo_pipeline::frames::GraspDecision;
+use dynamo_pipeline::frames::{DecisionStatus, GraspDecision};
+use dynamo_pipeline::rt::now_ns;
 use std::time::{Duration, Instant};
 
 /// Receive decisions until `n` more arrived (bounded); returns their sequence numbers.
@@ -42,8 +43,32 @@ fn stage(iso: &Isolation, name: &str) -> Guard {
     Guard::new(spawn(&args))
 }
 
+/// After `restart_ns`, the first decision on a frame captured after it: (latency from
+/// `restart_ns` to its arrival, the decision).
+fn first_fresh_decision(
+    sub: &dynamo_pipeline::transport::EdgeSubscriber<GraspDecision>,
+    restart_ns: u64,
+    limit: Duration,
+    what: &str,
+) -> (Duration, GraspDecision) {
+    let start = Instant::now();
+    loop {
+        assert!(
+            start.elapsed() < limit,
+            "{what}: no fresh decision within {limit:?}"
+        );
+        sub.wait(Duration::from_millis(20));
+        while let Some(s) = sub.next().expect("receive") {
+            if s.user_header().capture_time_ns > restart_ns {
+                let latency = now_ns().saturating_sub(restart_ns);
+                return (Duration::from_nanos(latency), *s.payload());
+            }
+        }
+    }
+}
+
 #[test]
-fn killed_stage_restarts_and_the_pipeline_resumes_then_cleans_up() {
+fn each_stage_killed_and_restarted_in_turn_the_pipeline_resumes_then_cleans_up() {
     let iso = Isolation::new("kill");
     {
         let transport = iso.transport();
@@ -52,44 +77,43 @@ fn killed_stage_restarts_and_the_pipeline_resumes_then_cleans_up() {
             .subscriber::<GraspDecision>(&node)
             .expect("decision subscriber");
 
-        let mut reach = stage(&iso, "reach");
-        let mut cluster = stage(&iso, "cluster");
-        let mut infer = stage(&iso, "infer");
-        let mut crop = stage(&iso, "crop");
-        let mut capture = stage(&iso, "capture");
+        let names = ["reach", "cluster", "infer", "crop", "capture"];
+        let mut stages: Vec<Guard> = names.iter().map(|n| stage(&iso, n)).collect();
+        collect_decisions(&decisions, 10, Duration::from_secs(60), "before the kills");
 
-        let before = collect_decisions(&decisions, 10, Duration::from_secs(60), "before the kill");
-        let last_before = *before.iter().max().unwrap();
-
-        // SIGKILL the crop process: no cleanup code runs in it.
-        crop.child().kill().expect("kill crop");
-        crop.child().wait().expect("reap crop");
-        let mut crop2 = stage(&iso, "crop");
-
-        let after = collect_decisions(&decisions, 10, Duration::from_secs(60), "after the restart");
-        let resumed: Vec<u64> = after.iter().copied().filter(|&s| s > last_before).collect();
-        assert!(
-            resumed.len() >= 5,
-            "decisions after restart should continue past sequence {last_before}: {after:?}"
-        );
+        // SIGKILL each process in turn (no cleanup code runs in it) and start it again:
+        // decisions on frames captured after the restart must come, and none may be a reject
+        // (a restarted capture numbers its frames from 0 again: a new run, not a stale join).
+        for (i, name) in names.iter().enumerate() {
+            stages[i].child().kill().expect("kill");
+            stages[i].child().wait().expect("reap");
+            let restart_ns = now_ns();
+            stages[i] = stage(&iso, name);
+            let (latency, d) = first_fresh_decision(
+                &decisions,
+                restart_ns,
+                Duration::from_secs(60),
+                &format!("after restarting {name}"),
+            );
+            eprintln!(
+                "{name}: first fresh decision {:.0} ms after the restart",
+                latency.as_secs_f64() * 1e3
+            );
+            assert_ne!(
+                d.status,
+                DecisionStatus::Rejected as u32,
+                "after restarting {name}: rejected with reason {}",
+                d.reason
+            );
+            // And it keeps deciding.
+            collect_decisions(&decisions, 5, Duration::from_secs(60), name);
+        }
 
         // Orderly shutdown of everything that is left.
-        for g in [
-            &mut capture,
-            &mut crop2,
-            &mut infer,
-            &mut cluster,
-            &mut reach,
-        ] {
+        for g in stages.iter_mut() {
             signal(g.child(), libc::SIGTERM);
         }
-        for (g, name) in [
-            (&mut capture, "capture"),
-            (&mut crop2, "crop"),
-            (&mut infer, "infer"),
-            (&mut cluster, "cluster"),
-            (&mut reach, "reach"),
-        ] {
+        for (g, name) in stages.iter_mut().zip(names) {
             let st = wait_exit(g.child(), Duration::from_secs(10), name);
             assert!(st.success(), "{name} exited with {st}");
         }
