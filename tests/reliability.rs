@@ -27,11 +27,27 @@ use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-fn tmpdir(name: &str) -> PathBuf {
+/// A fresh directory under the system's temporary directory, removed when dropped.
+struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn tmpdir(name: &str) -> TempDir {
     let d = std::env::temp_dir().join(format!("dynamo_rel_{}_{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
-    d
+    TempDir(d)
 }
 
 /// An external camera driver (this test) publishing into a `dynamo run` with
@@ -452,7 +468,8 @@ fn fifos_and_names_outside_the_recording_are_refused() {
     }
     // A symlink out of the recording.
     std::fs::remove_file(&depth).unwrap();
-    let outside = tmpdir("fifo_outside").join("depth.png");
+    let outside_dir = tmpdir("fifo_outside");
+    let outside = outside_dir.join("depth.png");
     std::fs::write(&outside, b"x").unwrap();
     std::os::unix::fs::symlink(&outside, &depth).unwrap();
     let (status, e) = crop(&dir);

@@ -25,6 +25,15 @@ use std::time::Duration;
 
 /// Longest a stage thread waits before it re-checks the stop flag.
 pub const STOP_POLL: Duration = Duration::from_millis(50);
+/// How long a source keeps its ports open after its last frame (`max_frames` reached, or
+/// the end of a recording) unless stopped first. iceoryx2 0.10 discards the samples of a
+/// publisher that is gone before the subscriber took them (upstream issue
+/// eclipse-iceoryx/iceoryx2#39), so a source that returned at once could lose its last
+/// frames; the launcher stops it as soon as the last decision arrived.
+pub const SOURCE_LINGER: Duration = Duration::from_secs(2);
+/// The same after a stop request: long enough for the next stage to take the last frame
+/// (microseconds when it is running), short against the 1 s stop.
+pub const SOURCE_LINGER_ON_STOP: Duration = Duration::from_millis(100);
 
 /// A processing stage: one input sample in, one output sample written in place.
 pub trait Stage {
@@ -421,6 +430,17 @@ where
             rec.record(leave - enter, enter.saturating_sub(tick), None);
         }
         sequence += 1;
+    }
+    // Keep the publisher alive until the frames sent are taken (see SOURCE_LINGER).
+    let stopped = stop.load(Ordering::Relaxed);
+    let linger = if stopped {
+        SOURCE_LINGER_ON_STOP
+    } else {
+        SOURCE_LINGER
+    };
+    let linger_until = now_ns() + linger.as_nanos() as u64;
+    while (stopped || !stop.load(Ordering::Relaxed)) && now_ns() < linger_until {
+        sleep_until_ns(now_ns() + STOP_POLL.as_nanos() as u64 / 5);
     }
     if let Some(rec) = &mut intervals {
         rec.flush(

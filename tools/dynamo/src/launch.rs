@@ -268,12 +268,18 @@ fn run_pipeline_inner(
             draining_since = Some(Instant::now());
             continue;
         }
-        if capture_idx.is_some() && capture_finished {
-            let done = *capture_done_at.get_or_insert_with(Instant::now);
-            let last = max_frames.saturating_sub(1);
-            let all_in = max_frames > 0 && tally.last_sequence == Some(last);
-            if all_in || done.elapsed() > DRAIN_TIMEOUT {
+        if capture_idx.is_some() {
+            // `--frames N`: done once frame N-1 is decided (the capture lingers with its
+            // ports open until then, so the last frames are not lost with its publisher).
+            let all_in = max_frames > 0 && tally.last_sequence == Some(max_frames - 1);
+            if all_in {
                 break;
+            }
+            if capture_finished {
+                let done = *capture_done_at.get_or_insert_with(Instant::now);
+                if done.elapsed() > DRAIN_TIMEOUT {
+                    break;
+                }
             }
         }
         if handles
