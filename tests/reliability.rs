@@ -233,6 +233,9 @@ fn a_flood_at_the_maximum_rate_decides_or_counts_every_frame() {
         fr["dropped"].as_u64().unwrap(),
     );
     assert_eq!(produced, decided + dropped, "{fr}");
+    // Every frame the driver sent is produced: none vanished uncounted (frames overwritten
+    // in the camera edge's buffer before the pipeline's first receive included).
+    assert_eq!(produced, first + 1500, "{fr}");
     // Latest frame wins: fewer decisions than frames, and none rejected for it.
     assert!(decided > 0 && dropped > 0, "{fr}");
     assert!(

@@ -316,6 +316,11 @@ where
             rec.record(leave - enter, queueing_ns, e2e_sample);
         }
     }
+    // Frames still waiting at the stop were delivered and will not be processed: count them
+    // as dropped here (for the first stage of an external camera, the driver's last frames).
+    if input.latest()?.is_some() {
+        input.add_drops(1);
+    }
     if let Some(rec) = &mut intervals {
         rec.flush(
             now_ns(),

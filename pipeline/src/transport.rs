@@ -468,15 +468,24 @@ impl DropTracker {
     pub fn observe(&mut self, header: &FrameHeader) {
         let seq = header.sequence;
         let lost_up = header.frames_lost_upstream;
-        if let Some((last_seq, last_lost_up)) = self.last {
-            let upstream_new = lost_up.saturating_sub(last_lost_up);
-            match seq.checked_sub(last_seq) {
-                Some(step) if step >= 1 && step - 1 <= MAX_SEQUENCE_GAP + upstream_new => {
-                    self.drops += (step - 1).saturating_sub(upstream_new);
+        match self.last {
+            Some((last_seq, last_lost_up)) => {
+                let upstream_new = lost_up.saturating_sub(last_lost_up);
+                match seq.checked_sub(last_seq) {
+                    Some(step) if step >= 1 && step - 1 <= MAX_SEQUENCE_GAP + upstream_new => {
+                        self.drops += (step - 1).saturating_sub(upstream_new);
+                    }
+                    // Back, repeated or far ahead: a new numbering; resynchronise.
+                    _ => self.restarts += 1,
                 }
-                // Back, repeated or far ahead: a new numbering; resynchronise.
-                _ => self.restarts += 1,
             }
+            // The first frame: producers number from 0, so frames 0..seq were sent and lost
+            // before this edge took one (overwritten in its buffer at start-up). A first
+            // number beyond MAX_SEQUENCE_GAP is a producer that ran before us: not counted.
+            None if seq <= MAX_SEQUENCE_GAP + lost_up => {
+                self.drops += seq.saturating_sub(lost_up);
+            }
+            None => {}
         }
         self.last = Some((seq, lost_up));
     }
@@ -590,6 +599,22 @@ mod tests {
             frames_lost_upstream: lost,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn frames_lost_before_the_first_one_are_counted_once() {
+        // The camera edge's buffer overflowed before its first receive: 0 and 1 are gone.
+        let mut camera = DropTracker::default();
+        camera.observe(&h(2, 0));
+        assert_eq!(camera.drops, 2);
+        // Downstream, the same frame arrives with those two counted upstream.
+        let mut next = DropTracker::default();
+        next.observe(&h(2, 2));
+        assert_eq!(next.drops, 0);
+        // A producer that was running long before the pipeline: not billions of drops.
+        let mut late = DropTracker::default();
+        late.observe(&h(1_000_000, 0));
+        assert_eq!((late.drops, late.restarts), (0, 0));
     }
 
     #[test]

@@ -113,9 +113,17 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
         sent += 1;
     }
     // iceoryx2 withdraws a publisher's samples when it closes: give the subscribers a moment
-    // to take the last ones (a one-frame replay would otherwise often deliver nothing).
-    let linger_until = now_ns() + LINGER_NS;
-    while now_ns() < linger_until && !stop.load(Ordering::Relaxed) {
+    // to take the last ones (a one-frame replay would otherwise often deliver nothing, and a
+    // replay stopped by a signal lost the frames still in the pipeline's buffer). After a
+    // signal the wait is shorter but still taken: those frames count as sent.
+    let stopped = stop.load(Ordering::Relaxed);
+    let linger_until = now_ns()
+        + if stopped {
+            dynamo_pipeline::runtime::SOURCE_LINGER_ON_STOP.as_nanos() as u64
+        } else {
+            LINGER_NS
+        };
+    while now_ns() < linger_until && (stopped || !stop.load(Ordering::Relaxed)) {
         sleep_until_ns(linger_until);
     }
     eprintln!(
