@@ -59,9 +59,23 @@ struct Driver {
 }
 
 impl Driver {
+    /// A driver whose publisher appears once the pipeline listens on the camera edge, as a
+    /// driver following the contract does: every frame it sends is then delivered.
     fn new(iso: &Isolation) -> Self {
         let transport = iso.transport();
         let node = transport.node("test_driver").expect("node");
+        let start = Instant::now();
+        while transport
+            .subscriber_count::<CameraFrame>(&node)
+            .expect("camera service")
+            == 0
+        {
+            assert!(
+                start.elapsed() < Duration::from_secs(90),
+                "the pipeline never subscribed to the camera edge"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
         Self {
             camera: transport.publisher::<CameraFrame>(&node).expect("camera"),
             decisions: transport
@@ -244,6 +258,61 @@ fn a_flood_at_the_maximum_rate_decides_or_counts_every_frame() {
         v["rejects"]
     );
     drop(d);
+    iso.assert_clean();
+}
+
+#[test]
+fn a_second_publisher_and_one_frame_replays_are_each_counted() {
+    let iso = Isolation::new("twopub");
+    let g = external_run(&iso, &[]);
+    let mut a = Driver::new(&iso);
+    let f = frames(1);
+    let mut next_a = a.until_up(&f, 0);
+    // A second driver on the same camera service, numbering from 0 while the first goes
+    // on from where it is: interleaved as fast as they go. Each numbering is checked on
+    // its own; no gap is invented and the second publisher is one restart.
+    let mut b = Driver::new(&iso);
+    let mut next_b = 0u64;
+    for _ in 0..200 {
+        a.send(&f, header(next_a));
+        b.send(&f, header(next_b));
+        next_a += 1;
+        next_b += 1;
+    }
+    // B's last frame decided (or counted) before B closes: then nothing of B's is lost
+    // with its publisher (iceoryx2#39).
+    b.send(&f, header(next_b));
+    b.decision(next_b, Duration::from_secs(10));
+    next_b += 1;
+    drop(b);
+    // Ten one-frame replays, one after another, each a new publisher numbering from 0
+    // (`dynamo replay` lingers after its frame, as the contract asks).
+    let dir = tmpdir("twopub_rec");
+    write_small(&dir, 0);
+    for _ in 0..10 {
+        let mut args: Vec<String> = ["replay", &dir.display().to_string(), "--frames", "1"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        args.extend(iso.args());
+        let out = dynamo().args(&args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let (status, v, stderr) = stop_and_report(g);
+    assert!(status.success(), "{stderr}");
+    let fr = &v["frames"];
+    assert_eq!(fr["unaccounted"], 0, "{fr}");
+    assert_eq!(
+        fr["produced"].as_u64().unwrap(),
+        next_a + next_b + 10,
+        "every frame of both drivers and the ten replays: {fr}"
+    );
+    assert_eq!(fr["camera_restarts"], 11, "B and ten replays: {fr}");
+    drop(a);
     iso.assert_clean();
 }
 

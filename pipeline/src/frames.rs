@@ -97,8 +97,11 @@ pub struct FrameHeader {
     pub frames_lost_upstream: u64,
     /// Why the frame was rejected ([`RejectReason`] code); 0 = valid.
     pub reject_reason: u32,
-    /// Reserved, 0.
-    pub reserved: u32,
+    /// The publisher's own count of the samples it sent on this edge (0, 1, 2, ...,
+    /// wrapping), stamped by the pipeline's publishers: a consumer finds the samples lost on
+    /// its edge from the gaps, whatever the camera numbering does. Drivers leave it 0 (the
+    /// camera edge is checked on `sequence`, per publisher).
+    pub edge_sequence: u32,
 }
 
 /// Why a frame was rejected. The code travels in [`FrameHeader::reject_reason`] to the

@@ -169,7 +169,7 @@ fn wait_set() -> Result<WaitSet<Ipc>, PipelineError> {
 pub fn sanitize_driver_header(h: &mut FrameHeader, now_ns: u64) {
     h.reject_reason = 0;
     h.frames_lost_upstream = 0;
-    h.reserved = 0;
+    h.edge_sequence = 0;
     let (enter, leave) = (h.stage_enter_ns[0], h.stage_leave_ns[0]);
     h.stage_enter_ns = [0; crate::frames::STAGE_COUNT];
     h.stage_leave_ns = [0; crate::frames::STAGE_COUNT];

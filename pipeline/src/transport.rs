@@ -23,7 +23,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::fmt::Debug;
 
 /// The iceoryx2 service flavour: inter-process, owner-only permissions.
@@ -361,19 +361,38 @@ impl Transport {
         })
     }
 
+    /// Subscribers on an edge now: a driver can wait for the pipeline to listen before it
+    /// creates its publisher, so that none of its frames goes to nobody.
+    pub fn subscriber_count<T: EdgePayload>(
+        &self,
+        node: &Node<Ipc>,
+    ) -> Result<usize, PipelineError> {
+        Ok(self
+            .pubsub::<T>(node, T::EDGE)?
+            .dynamic_config()
+            .number_of_subscribers())
+    }
+
     /// Subscriber (and wake-up listener) of an edge.
     pub fn subscriber<T: EdgePayload>(
         &self,
         node: &Node<Ipc>,
     ) -> Result<EdgeSubscriber<T>, PipelineError> {
         let edge = T::EDGE;
-        let subscriber = self
-            .pubsub::<T>(node, edge)?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| {
-                transport_err(format!("subscriber on {:?}", self.service_name(edge)), e)
-            })?;
+        let factory = self.pubsub::<T>(node, edge)?;
+        // The publishers that exist now: their numbering began before we could see it.
+        let mut preexisting = [0u128; TRACKED_PUBLISHERS];
+        let mut n = 0;
+        factory.dynamic_config().list_publishers(|p| {
+            if n < TRACKED_PUBLISHERS {
+                preexisting[n] = p.publisher_id.value();
+                n += 1;
+            }
+            CallbackProgression::Continue
+        });
+        let subscriber = factory.subscriber_builder().create().map_err(|e| {
+            transport_err(format!("subscriber on {:?}", self.service_name(edge)), e)
+        })?;
         let listener = self
             .event(node, edge)?
             .listener_builder()
@@ -382,7 +401,7 @@ impl Transport {
         Ok(EdgeSubscriber {
             subscriber,
             listener,
-            tracker: Cell::new(DropTracker::default()),
+            tracker: RefCell::new(PublisherTrackers::new(&preexisting[..n])),
             received: Cell::new(0),
         })
     }
@@ -426,6 +445,7 @@ impl<T: EdgePayload> EdgePublisher<T> {
     ) -> Result<u64, PipelineError> {
         let publish_time_ns = now_ns();
         header.publish_time_ns = publish_time_ns;
+        header.edge_sequence = self.published as u32;
         *sample.user_header_mut() = header;
         sample
             .send()
@@ -452,10 +472,13 @@ impl<T: EdgePayload> EdgePublisher<T> {
 /// restart instead of as billions of drops.
 pub const MAX_SEQUENCE_GAP: u64 = 1000;
 
-/// Counts frames lost on one edge from sequence gaps, net of upstream losses.
+/// Counts frames lost on one edge from one publisher's sequence gaps, net of upstream losses.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct DropTracker {
     last: Option<(u64, u64)>,
+    /// The publisher appeared after this edge's subscriber: its frames before the first one
+    /// taken were sent to us and lost (see [`DropTracker::observe`]).
+    pub counts_from_zero: bool,
     /// Frames lost on this edge so far.
     pub drops: u64,
     /// Times the producer's numbering restarted (stepped back, repeated, or jumped by more
@@ -479,10 +502,10 @@ impl DropTracker {
                     _ => self.restarts += 1,
                 }
             }
-            // The first frame: producers number from 0, so frames 0..seq were sent and lost
-            // before this edge took one (overwritten in its buffer at start-up). A first
-            // number beyond MAX_SEQUENCE_GAP is a producer that ran before us: not counted.
-            None if seq <= MAX_SEQUENCE_GAP + lost_up => {
+            // The first frame of a publisher that appeared after us: producers number from
+            // 0, so frames 0..seq were sent and lost before this edge took one (overwritten
+            // in its buffer). A first number beyond MAX_SEQUENCE_GAP is not a fresh numbering.
+            None if self.counts_from_zero && seq <= MAX_SEQUENCE_GAP + lost_up => {
                 self.drops += seq.saturating_sub(lost_up);
             }
             None => {}
@@ -496,26 +519,136 @@ impl DropTracker {
     }
 }
 
+/// Publishers tracked at once per edge (the largest `max_publishers` of [`edge_qos`]).
+const TRACKED_PUBLISHERS: usize = 8;
+
+/// One [`DropTracker`] per publisher of an edge, so that two publishers' interleaved
+/// numberings (a driver and its restarted successor, or a second driver) are each checked
+/// for gaps on their own and every gap is attributed to the publisher that made it. Fixed
+/// slots (no allocation); the least recently seen publisher's slot is reused, its counts kept.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct PublisherTrackers {
+    slots: [Option<(u128, DropTracker, u64)>; TRACKED_PUBLISHERS],
+    /// Publishers that existed when the subscriber was created.
+    preexisting: [Option<u128>; TRACKED_PUBLISHERS],
+    retired_drops: u64,
+    retired_restarts: u64,
+    /// Frames counted as lost by the edge itself (stale samples, unmatched joins).
+    extra_drops: u64,
+    seen: u64,
+    publishers_seen: u64,
+}
+
+impl PublisherTrackers {
+    /// Trackers for an edge whose subscriber saw `preexisting` publishers at its creation.
+    /// Each publisher numbers its own samples from 0 (a camera its frames, a stage its
+    /// `edge_sequence`).
+    pub fn new(preexisting: &[u128]) -> Self {
+        let mut t = Self::default();
+        for (slot, id) in t.preexisting.iter_mut().zip(preexisting) {
+            *slot = Some(*id);
+        }
+        t
+    }
+
+    /// Account for one header from publisher `publisher`.
+    pub fn observe(&mut self, publisher: u128, header: &FrameHeader) {
+        self.seen += 1;
+        let now = self.seen;
+        let idx = match self
+            .slots
+            .iter()
+            .position(|s| s.is_some_and(|(id, _, _)| id == publisher))
+        {
+            Some(i) => i,
+            None => {
+                // A publisher we have not seen: after the first, a new producer (a restarted
+                // or a second driver) is a restart of the edge's numbering.
+                if self.publishers_seen > 0 {
+                    self.retired_restarts += 1;
+                }
+                self.publishers_seen += 1;
+                let i = self
+                    .slots
+                    .iter()
+                    .position(Option::is_none)
+                    .unwrap_or_else(|| {
+                        let (i, _) = self
+                            .slots
+                            .iter()
+                            .enumerate()
+                            .min_by_key(|(_, s)| s.map_or(0, |(_, _, used)| used))
+                            .expect("TRACKED_PUBLISHERS > 0");
+                        i
+                    });
+                if let Some((_, old, _)) = self.slots[i] {
+                    self.retired_drops += old.drops;
+                    self.retired_restarts += old.restarts;
+                }
+                let tracker = DropTracker {
+                    counts_from_zero: !self.preexisting.contains(&Some(publisher)),
+                    ..Default::default()
+                };
+                self.slots[i] = Some((publisher, tracker, now));
+                i
+            }
+        };
+        if let Some((_, tracker, used)) = &mut self.slots[idx] {
+            tracker.observe(header);
+            *used = now;
+        }
+    }
+
+    /// Count `n` frames as lost on this edge.
+    pub fn add_drops(&mut self, n: u64) {
+        self.extra_drops += n;
+    }
+
+    /// Frames lost on this edge so far, over all publishers.
+    pub fn drops(&self) -> u64 {
+        self.retired_drops
+            + self.extra_drops
+            + self
+                .slots
+                .iter()
+                .flatten()
+                .map(|(_, t, _)| t.drops)
+                .sum::<u64>()
+    }
+
+    /// Restarts of the edge's numbering so far, over all publishers (see
+    /// [`DropTracker::restarts`]), plus every new publisher after the first.
+    pub fn restarts(&self) -> u64 {
+        self.retired_restarts
+            + self
+                .slots
+                .iter()
+                .flatten()
+                .map(|(_, t, _)| t.restarts)
+                .sum::<u64>()
+    }
+}
+
 /// Receiving side of an edge.
 pub struct EdgeSubscriber<T: EdgePayload> {
     subscriber: Subscriber<Ipc, T, FrameHeader>,
     listener: Listener<Ipc>,
-    tracker: Cell<DropTracker>,
+    tracker: RefCell<PublisherTrackers>,
     received: Cell<u64>,
 }
 
 impl<T: EdgePayload> EdgeSubscriber<T> {
-    fn observe(&self, header: &FrameHeader) {
-        let mut t = self.tracker.get();
-        if T::WRITTEN_BY_DRIVERS {
-            // A driver's loss counter is not ours to trust: every gap is this edge's.
-            let mut h = *header;
-            h.frames_lost_upstream = 0;
-            t.observe(&h);
-        } else {
-            t.observe(header);
+    fn observe(&self, sample: &InSample<T>) {
+        let publisher = sample.header().publisher_id().value();
+        let mut header = *sample.user_header();
+        // Gaps are counted per publisher on what it numbers itself: a driver its camera
+        // sequence (its loss counter is not ours to trust), the pipeline's publishers their
+        // edge_sequence (so two cameras' interleaved numbers cannot hide a loss downstream).
+        if !T::WRITTEN_BY_DRIVERS {
+            header.sequence = u64::from(header.edge_sequence);
         }
-        self.tracker.set(t);
+        header.frames_lost_upstream = 0;
+        self.tracker.borrow_mut().observe(publisher, &header);
         self.received.set(self.received.get() + 1);
     }
 
@@ -526,7 +659,7 @@ impl<T: EdgePayload> EdgeSubscriber<T> {
         loop {
             match self.subscriber.receive() {
                 Ok(Some(s)) => {
-                    self.observe(s.user_header());
+                    self.observe(&s);
                     if newest.is_some() {
                         // The one we held is stale now: a drop on this edge.
                         self.add_drops(1);
@@ -543,7 +676,7 @@ impl<T: EdgePayload> EdgeSubscriber<T> {
     pub fn next(&self) -> Result<Option<InSample<T>>, PipelineError> {
         match self.subscriber.receive() {
             Ok(Some(s)) => {
-                self.observe(s.user_header());
+                self.observe(&s);
                 Ok(Some(s))
             }
             Ok(None) => Ok(None),
@@ -553,19 +686,17 @@ impl<T: EdgePayload> EdgeSubscriber<T> {
 
     /// Frames lost on this edge so far.
     pub fn drops(&self) -> u64 {
-        self.tracker.get().drops
+        self.tracker.borrow().drops()
     }
 
-    /// Times the producer's numbering restarted (see [`DropTracker::restarts`]).
+    /// Times the producer's numbering restarted (see [`PublisherTrackers::restarts`]).
     pub fn restarts(&self) -> u64 {
-        self.tracker.get().restarts
+        self.tracker.borrow().restarts()
     }
 
     /// Count `n` frames as lost on this edge (e.g. a join that could not match them).
     pub fn add_drops(&self, n: u64) {
-        let mut t = self.tracker.get();
-        t.drops += n;
-        self.tracker.set(t);
+        self.tracker.borrow_mut().add_drops(n);
     }
 
     /// Samples received so far.
@@ -603,18 +734,50 @@ mod tests {
 
     #[test]
     fn frames_lost_before_the_first_one_are_counted_once() {
-        // The camera edge's buffer overflowed before its first receive: 0 and 1 are gone.
-        let mut camera = DropTracker::default();
-        camera.observe(&h(2, 0));
-        assert_eq!(camera.drops, 2);
-        // Downstream, the same frame arrives with those two counted upstream.
-        let mut next = DropTracker::default();
-        next.observe(&h(2, 2));
-        assert_eq!(next.drops, 0);
-        // A producer that was running long before the pipeline: not billions of drops.
-        let mut late = DropTracker::default();
-        late.observe(&h(1_000_000, 0));
-        assert_eq!((late.drops, late.restarts), (0, 0));
+        // A driver that started after the pipeline; the camera edge's buffer overflowed
+        // before its first receive: 0 and 1 are gone.
+        let mut camera = PublisherTrackers::new(&[]);
+        camera.observe(7, &h(2, 0));
+        assert_eq!(camera.drops(), 2);
+        // A publisher that was there before the subscriber (a stage restarted mid-run):
+        // its earlier frames were never ours to lose.
+        let mut restarted = PublisherTrackers::new(&[9]);
+        restarted.observe(9, &h(500, 0));
+        assert_eq!(restarted.drops(), 0);
+        // A far first number is not a fresh numbering either.
+        let mut late = PublisherTrackers::new(&[]);
+        late.observe(7, &h(1_000_000, 0));
+        assert_eq!((late.drops(), late.restarts()), (0, 0));
+    }
+
+    #[test]
+    fn two_publishers_interleaved_are_tracked_apart() {
+        // A driver at 100.. and a second one from 0, alternating: no gap is invented, the
+        // second publisher is one restart, and a frame each one lost is counted once.
+        let mut t = PublisherTrackers::new(&[1]);
+        for i in 0..10u64 {
+            if i != 4 {
+                t.observe(1, &h(100 + i, 0));
+            }
+            if i != 7 {
+                t.observe(2, &h(i, 0));
+            }
+        }
+        assert_eq!(t.drops(), 2);
+        assert_eq!(t.restarts(), 1);
+        t.add_drops(3);
+        assert_eq!(t.drops(), 5);
+    }
+
+    #[test]
+    fn more_publishers_than_slots_keep_their_counts() {
+        let mut t = PublisherTrackers::new(&[]);
+        for p in 0..(TRACKED_PUBLISHERS as u128 + 3) {
+            t.observe(p, &h(0, 0));
+            t.observe(p, &h(2, 0)); // one lost per publisher
+        }
+        assert_eq!(t.drops(), TRACKED_PUBLISHERS as u64 + 3);
+        assert_eq!(t.restarts(), TRACKED_PUBLISHERS as u64 + 2);
     }
 
     #[test]

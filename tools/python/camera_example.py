@@ -29,7 +29,7 @@ class FrameHeader(ctypes.Structure):
         ("stage_leave_ns", ctypes.c_uint64 * STAGES),
         ("frames_lost_upstream", ctypes.c_uint64),
         ("reject_reason", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("edge_sequence", ctypes.c_uint32),
     ]
 
     @staticmethod
