@@ -537,6 +537,8 @@ pub struct PublisherTrackers {
     extra_drops: u64,
     seen: u64,
     publishers_seen: u64,
+    /// Downstream edges: the camera sequence and upstream loss count of the last sample.
+    last_camera: Option<(u64, u64)>,
 }
 
 impl PublisherTrackers {
@@ -551,8 +553,12 @@ impl PublisherTrackers {
         t
     }
 
-    /// Account for one header from publisher `publisher`.
-    pub fn observe(&mut self, publisher: u128, header: &FrameHeader) {
+    /// Account for one sample from `publisher`, numbered `header.sequence` by it. On
+    /// downstream edges `camera` carries the sample's camera sequence and upstream loss
+    /// count: when a new publisher takes over (a restarted stage), the frames between the
+    /// last one of its predecessor and its first were lost in the restart, net of what
+    /// upstream counted (as one tracker over the camera numbers would count them).
+    pub fn observe(&mut self, publisher: u128, header: &FrameHeader, camera: Option<(u64, u64)>) {
         self.seen += 1;
         let now = self.seen;
         let idx = match self
@@ -566,6 +572,27 @@ impl PublisherTrackers {
                 // or a second driver) is a restart of the edge's numbering.
                 if self.publishers_seen > 0 {
                     self.retired_restarts += 1;
+                    if let (Some((seq, lost)), Some((last_seq, last_lost))) =
+                        (camera, self.last_camera)
+                    {
+                        if !self.preexisting.contains(&Some(publisher)) {
+                            let upstream_new = lost.saturating_sub(last_lost);
+                            if let Some(step) = seq.checked_sub(last_seq) {
+                                if step >= 1 && step - 1 <= MAX_SEQUENCE_GAP + upstream_new {
+                                    // The new publisher's own frames before this one are
+                                    // counted by its tracker (first-frame rule), not here.
+                                    let own_before = if header.sequence <= MAX_SEQUENCE_GAP {
+                                        header.sequence
+                                    } else {
+                                        0
+                                    };
+                                    self.retired_drops += (step - 1)
+                                        .saturating_sub(upstream_new)
+                                        .saturating_sub(own_before);
+                                }
+                            }
+                        }
+                    }
                 }
                 self.publishers_seen += 1;
                 let i = self
@@ -596,6 +623,9 @@ impl PublisherTrackers {
         if let Some((_, tracker, used)) = &mut self.slots[idx] {
             tracker.observe(header);
             *used = now;
+        }
+        if camera.is_some() {
+            self.last_camera = camera;
         }
     }
 
@@ -644,11 +674,15 @@ impl<T: EdgePayload> EdgeSubscriber<T> {
         // Gaps are counted per publisher on what it numbers itself: a driver its camera
         // sequence (its loss counter is not ours to trust), the pipeline's publishers their
         // edge_sequence (so two cameras' interleaved numbers cannot hide a loss downstream).
+        let camera =
+            (!T::WRITTEN_BY_DRIVERS).then_some((header.sequence, header.frames_lost_upstream));
         if !T::WRITTEN_BY_DRIVERS {
             header.sequence = u64::from(header.edge_sequence);
         }
         header.frames_lost_upstream = 0;
-        self.tracker.borrow_mut().observe(publisher, &header);
+        self.tracker
+            .borrow_mut()
+            .observe(publisher, &header, camera);
         self.received.set(self.received.get() + 1);
     }
 
@@ -737,16 +771,16 @@ mod tests {
         // A driver that started after the pipeline; the camera edge's buffer overflowed
         // before its first receive: 0 and 1 are gone.
         let mut camera = PublisherTrackers::new(&[]);
-        camera.observe(7, &h(2, 0));
+        camera.observe(7, &h(2, 0), None);
         assert_eq!(camera.drops(), 2);
         // A publisher that was there before the subscriber (a stage restarted mid-run):
         // its earlier frames were never ours to lose.
         let mut restarted = PublisherTrackers::new(&[9]);
-        restarted.observe(9, &h(500, 0));
+        restarted.observe(9, &h(500, 0), None);
         assert_eq!(restarted.drops(), 0);
         // A far first number is not a fresh numbering either.
         let mut late = PublisherTrackers::new(&[]);
-        late.observe(7, &h(1_000_000, 0));
+        late.observe(7, &h(1_000_000, 0), None);
         assert_eq!((late.drops(), late.restarts()), (0, 0));
     }
 
@@ -757,10 +791,10 @@ mod tests {
         let mut t = PublisherTrackers::new(&[1]);
         for i in 0..10u64 {
             if i != 4 {
-                t.observe(1, &h(100 + i, 0));
+                t.observe(1, &h(100 + i, 0), None);
             }
             if i != 7 {
-                t.observe(2, &h(i, 0));
+                t.observe(2, &h(i, 0), None);
             }
         }
         assert_eq!(t.drops(), 2);
@@ -770,11 +804,32 @@ mod tests {
     }
 
     #[test]
+    fn a_restarted_stage_loses_the_frames_between_its_predecessor_and_itself() {
+        // Downstream of a stage: its samples 0.. carry camera frames 40..=50; it is killed,
+        // a new process (publisher 6) resumes with camera frame 58: 51..=57 were lost in
+        // the restart, of which 2 were counted upstream meanwhile.
+        let mut t = PublisherTrackers::new(&[]);
+        for (i, cam) in (40..=50u64).enumerate() {
+            t.observe(5, &h(i as u64, 0), Some((cam, 10)));
+        }
+        assert_eq!(t.drops(), 0);
+        t.observe(6, &h(0, 0), Some((58, 12)));
+        assert_eq!((t.drops(), t.restarts()), (5, 1));
+        // Had the new one's first two samples been overwritten before we took one, they
+        // count once (its own numbering), not again in the camera gap: 51..=59 are 9
+        // frames, 2 counted upstream, so 7 here (2 of its own, 5 in the restart).
+        let mut u = PublisherTrackers::new(&[]);
+        u.observe(5, &h(0, 0), Some((50, 10)));
+        u.observe(6, &h(2, 0), Some((60, 12)));
+        assert_eq!(u.drops(), 7);
+    }
+
+    #[test]
     fn more_publishers_than_slots_keep_their_counts() {
         let mut t = PublisherTrackers::new(&[]);
         for p in 0..(TRACKED_PUBLISHERS as u128 + 3) {
-            t.observe(p, &h(0, 0));
-            t.observe(p, &h(2, 0)); // one lost per publisher
+            t.observe(p, &h(0, 0), None);
+            t.observe(p, &h(2, 0), None); // one lost per publisher
         }
         assert_eq!(t.drops(), TRACKED_PUBLISHERS as u64 + 3);
         assert_eq!(t.restarts(), TRACKED_PUBLISHERS as u64 + 2);
