@@ -11,11 +11,8 @@ use dynamo_rt_config::Config;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dynamo_bad_{}_{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmpdir(name: &str) -> TempDir {
+    TempDir::new("bad", name)
 }
 
 fn meta(w: u32, h: u32) -> FrameMeta {

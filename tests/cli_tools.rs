@@ -4,13 +4,9 @@
 mod common;
 
 use common::*;
-use std::path::PathBuf;
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dynamo_cli_{}_{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmpdir(name: &str) -> TempDir {
+    TempDir::new("cli", name)
 }
 
 fn json_of(args: &[&str]) -> serde_json::Value {

@@ -189,3 +189,35 @@ pub fn shared_dir() -> PathBuf {
 pub fn quick_scene_args() -> Vec<String> {
     vec!["--set".into(), "camera.scene_count=2".into()]
 }
+
+/// A fresh directory under the system's temporary directory, `dynamo_<group>_<pid>_<name>`,
+/// removed with everything in it when dropped (tests leave nothing behind).
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    pub fn new(group: &str, name: &str) -> Self {
+        let d = std::env::temp_dir().join(format!("dynamo_{group}_{}_{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        TempDir(d)
+    }
+}
+
+impl std::ops::Deref for TempDir {
+    type Target = std::path::Path;
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::path::Path> for TempDir {
+    fn as_ref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
