@@ -135,16 +135,7 @@ impl NormalMap {
             for c in 0..GRID {
                 let cell = r * GRID + c;
                 if is_surface(t, cell) {
-                    let p = t.point(cell);
-                    let (x, y, z) = (
-                        (p[0] - reference[0]) as f64,
-                        (p[1] - reference[1]) as f64,
-                        (p[2] - reference[2]) as f64,
-                    );
-                    let m = [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z];
-                    for k in 0..10 {
-                        row[k] += m[k];
-                    }
+                    add_point_moments(&mut row, t.point(cell), reference);
                 }
                 let above = self.sat[r * w + c + 1];
                 let dst = &mut self.sat[(r + 1) * w + c + 1];
@@ -209,22 +200,26 @@ pub fn window_moments_direct(
     for r in r0..r1 {
         for c in c0..c1 {
             let k = r * GRID + c;
-            if !is_surface(t, k) {
-                continue;
-            }
-            let q = t.point(k);
-            let (x, y, z) = (
-                (q[0] - reference[0]) as f64,
-                (q[1] - reference[1]) as f64,
-                (q[2] - reference[2]) as f64,
-            );
-            let m = [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z];
-            for i in 0..10 {
-                s[i] += m[i];
+            if is_surface(t, k) {
+                add_point_moments(&mut s, t.point(k), reference);
             }
         }
     }
     s
+}
+
+/// Add one point's moments about `reference` to `sums`: count, x, y, z and the six
+/// second-order products (xx, xy, xz, yy, yz, zz), in f64.
+fn add_point_moments(sums: &mut [f64; 10], p: [f32; 3], reference: [f32; 3]) {
+    let (x, y, z) = (
+        (p[0] - reference[0]) as f64,
+        (p[1] - reference[1]) as f64,
+        (p[2] - reference[2]) as f64,
+    );
+    let m = [1.0, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z];
+    for (acc, v) in sums.iter_mut().zip(m) {
+        *acc += v;
+    }
 }
 
 /// A plane through the points whose moments (about `reference`) are `s`: the centroid
