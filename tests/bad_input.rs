@@ -15,23 +15,6 @@ fn tmpdir(name: &str) -> TempDir {
     TempDir::new("bad", name)
 }
 
-fn meta(w: u32, h: u32) -> FrameMeta {
-    FrameMeta {
-        width: w,
-        height: h,
-        fx: 500.0,
-        fy: 500.0,
-        cx: w as f32 / 2.0,
-        cy: h as f32 / 2.0,
-        depth_unit_m: 0.00025,
-        target_id: 3,
-        joint_positions_rad: [0.0; 6],
-        capture_time_ns: 0,
-        depth: String::new(),
-        mask: String::new(),
-    }
-}
-
 /// A 320x240 frame: a target square (id 3) at 0.5 m in front of a wall at 0.8 m.
 fn good_frame(dir: &Path, m: &FrameMeta) -> PathBuf {
     let (w, h) = (m.width as usize, m.height as usize);
@@ -69,7 +52,7 @@ fn crop_err(dir: &Path, extra: &[&str]) -> String {
 #[test]
 fn good_recording_crops() {
     let dir = tmpdir("good");
-    good_frame(&dir, &meta(320, 240));
+    good_frame(&dir, &test_frame_meta(320, 240));
     let out = dynamo()
         .args([
             "crop",
@@ -92,7 +75,7 @@ fn good_recording_crops() {
 #[test]
 fn truncated_and_non_png_files_are_named() {
     let dir = tmpdir("trunc");
-    good_frame(&dir, &meta(320, 240));
+    good_frame(&dir, &test_frame_meta(320, 240));
     let depth = dir.join("frame_000000_depth.png");
     let bytes = std::fs::read(&depth).unwrap();
     std::fs::write(&depth, &bytes[..bytes.len() / 2]).unwrap();
@@ -112,7 +95,7 @@ fn truncated_and_non_png_files_are_named() {
 #[test]
 fn wrong_dimensions_and_size_mismatch_are_named() {
     let dir = tmpdir("dims");
-    good_frame(&dir, &meta(320, 240));
+    good_frame(&dir, &test_frame_meta(320, 240));
     // Mask of a different size than the depth.
     write_png_grey(
         &dir.join("frame_000000_mask.png"),
@@ -129,7 +112,7 @@ fn wrong_dimensions_and_size_mismatch_are_named() {
     );
     // An image beyond the camera edge's capacity.
     let dir = tmpdir("huge");
-    let m = meta(2000, 10);
+    let m = test_frame_meta(2000, 10);
     let e = {
         std::fs::create_dir_all(&dir).unwrap();
         write_png_grey(
@@ -167,7 +150,7 @@ fn wrong_dimensions_and_size_mismatch_are_named() {
 
 #[test]
 fn zero_nan_depth_absent_target_and_bad_intrinsics_are_named() {
-    let m = meta(320, 240);
+    let m = test_frame_meta(320, 240);
     // All-zero depth.
     let dir = tmpdir("zero");
     write_frame(&dir, 0, &m, &vec![0u16; 320 * 240], &vec![3u8; 320 * 240]).unwrap();

@@ -3,8 +3,8 @@
 //! tools/reference/dynamo_grasp_preprocess.py (a numpy transcription of the original code,
 //! stored as tests/data/dynamo_grasp_single_original.npy) to 1e-6.
 
-use dynamo_capture::recording::{read_npy_f32, DepthData, MetaOverrides, Recording};
-use dynamo_crop::{crop_original, ImageView, MetresDepth};
+use dynamo_capture::recording::{read_npy_f32, MetaOverrides, Recording};
+use dynamo_crop::crop_original;
 use dynamo_pipeline::frames::{boxed_zeroed, CropTensor};
 use std::path::PathBuf;
 
@@ -26,17 +26,8 @@ fn original_mode_matches_the_reference_preprocessing() {
     o.target_id = Some(49);
     let rec = Recording::open(&sample, o).expect("open sample");
     let f = rec.load(0).expect("load sample");
-    let DepthData::Metres(depth) = &f.depth else {
-        panic!("sample depth is float metres")
-    };
-    let view = ImageView {
-        width: f.meta.width as usize,
-        height: f.meta.height as usize,
-        intrinsics: [f.meta.fx, f.meta.fy, f.meta.cx, f.meta.cy],
-        depth: MetresDepth(depth),
-        mask: &f.mask,
-        target_id: 49,
-    };
+    let view = common::metres_view(&f);
+    assert_eq!(view.target_id, 49);
     let mut t = boxed_zeroed::<CropTensor>();
     crop_original(&view, &mut t).expect("crop");
     let (shape, reference) =

@@ -17,7 +17,7 @@
 mod common;
 
 use common::*;
-use dynamo_capture::recording::{write_frame, FrameMeta};
+use dynamo_capture::recording::write_frame;
 use dynamo_pipeline::frames::{
     CameraFrame, DecisionStatus, FrameHeader, GraspDecision, RejectReason,
 };
@@ -124,15 +124,9 @@ fn header(sequence: u64) -> FrameHeader {
 }
 
 fn external_run(iso: &Isolation, extra: &[&str]) -> Guard {
-    let mut args = vec![
-        "run".to_string(),
-        "--json".into(),
-        "--set".into(),
-        "camera.source=\"external\"".into(),
-    ];
-    args.extend(extra.iter().map(|s| s.to_string()));
-    args.extend(iso.args());
-    Guard::new(spawn(&args))
+    let mut args = vec!["run", "--json", "--set", "camera.source=\"external\""];
+    args.extend(extra);
+    Guard::new(spawn(&iso.with(&args)))
 }
 
 fn stop_and_report(mut g: Guard) -> (std::process::ExitStatus, serde_json::Value, String) {
@@ -271,12 +265,11 @@ fn a_second_publisher_and_one_frame_replays_are_each_counted() {
     let dir = tmpdir("twopub_rec");
     write_small(&dir, 0);
     for _ in 0..10 {
-        let mut args: Vec<String> = ["replay", &dir.display().to_string(), "--frames", "1"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        args.extend(iso.args());
-        let out = dynamo().args(&args).output().unwrap();
+        let dir_arg = dir.display().to_string();
+        let out = dynamo()
+            .args(iso.with(&["replay", &dir_arg, "--frames", "1"]))
+            .output()
+            .unwrap();
         assert!(
             out.status.success(),
             "{}",
@@ -410,23 +403,6 @@ fn frames_n_ends_an_external_camera_run_and_its_frames_are_accounted() {
     iso.assert_clean();
 }
 
-fn meta(w: u32, h: u32) -> FrameMeta {
-    FrameMeta {
-        width: w,
-        height: h,
-        fx: 500.0,
-        fy: 500.0,
-        cx: w as f32 / 2.0,
-        cy: h as f32 / 2.0,
-        depth_unit_m: 0.00025,
-        target_id: 3,
-        joint_positions_rad: dynamo_rt_config::DYNAMO_GRASP_HOME_POSE_RAD,
-        capture_time_ns: 0,
-        depth: String::new(),
-        mask: String::new(),
-    }
-}
-
 fn write_small(dir: &Path, i: usize) -> PathBuf {
     let (w, h) = (64usize, 48usize);
     let mut depth = vec![(0.8 / 0.00025) as u16; w * h];
@@ -437,7 +413,7 @@ fn write_small(dir: &Path, i: usize) -> PathBuf {
             mask[v * w + u] = 3;
         }
     }
-    write_frame(dir, i, &meta(w as u32, h as u32), &depth, &mask).unwrap()
+    write_frame(dir, i, &test_frame_meta(w as u32, h as u32), &depth, &mask).unwrap()
 }
 
 #[test]
@@ -450,7 +426,7 @@ fn replay_streams_instead_of_decoding_everything_first() {
     // Frame 200 cannot be decoded: a replay that decodes the recording ahead fails at
     // start-up; one that streams decides the first frame.
     std::fs::write(dir.join("frame_000200_depth.png"), b"not a png").unwrap();
-    let mut args: Vec<String> = [
+    let v = run_json(&iso.with(&[
         "run",
         "--json",
         "--frames",
@@ -459,15 +435,7 @@ fn replay_streams_instead_of_decoding_everything_first() {
         "camera.source=\"replay\"",
         "--set",
         &format!("camera.replay_dir=\"{}\"", dir.display()),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    args.extend(iso.args());
-    let out = dynamo().args(&args).output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    ]));
     assert_eq!(v["frames"]["decided"], 1, "{}", v["frames"]);
     iso.assert_clean();
 }
@@ -667,22 +635,14 @@ fn model_outputs_out_of_range_reject_frames_and_oversized_models_fail_at_start_u
     let model = dir.join("sum.onnx");
     std::fs::write(&model, sum_model()).unwrap();
     let iso = Isolation::new("outrange");
-    let mut args: Vec<String> = [
+    let v = run_json(&iso.with(&[
         "run",
         "--json",
         "--frames",
         "3",
         "--set",
         &format!("infer.model_path=\"{}\"", model.display()),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    args.extend(iso.args());
-    let out = dynamo().args(&args).output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    ]));
     assert_eq!(v["rejects"]["inference_failed"], 3, "{}", v["rejects"]);
     assert!(v["decisions"].get("grasp").is_none(), "{}", v["decisions"]);
     iso.assert_clean();
@@ -693,13 +653,11 @@ fn model_outputs_out_of_range_reject_frames_and_oversized_models_fail_at_start_u
         .set_len(600 << 20)
         .unwrap();
     let iso = Isolation::new("bigmodel");
-    let mut args: Vec<String> = ["run", "--frames", "1", "--set"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    args.push(format!("infer.model_path=\"{}\"", big.display()));
-    args.extend(iso.args());
-    let out = dynamo().args(&args).output().unwrap();
+    let big_arg = format!("infer.model_path=\"{}\"", big.display());
+    let out = dynamo()
+        .args(iso.with(&["run", "--frames", "1", "--set", &big_arg]))
+        .output()
+        .unwrap();
     let e = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{e}");
     assert!(e.contains("big.onnx") && e.contains("bytes allowed"), "{e}");

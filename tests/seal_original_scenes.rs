@@ -12,8 +12,8 @@
 //! where the original recorded more than 0.9 (scene 1's face, turned 2.5 deg, 0.998), at most
 //! 0.85 where it recorded less than 0.8 (scene 0's face, turned 8 deg: 0.76-0.79, and one 0).
 
-use dynamo_capture::recording::{DepthData, MetaOverrides, Recording};
-use dynamo_crop::{crop, CropScratch, ImageView, MetresDepth};
+use dynamo_capture::recording::{MetaOverrides, Recording};
+use dynamo_crop::{crop, CropScratch};
 use dynamo_infer::seal::{seal_score_along, SealParams};
 use dynamo_pipeline::frames::{boxed_zeroed, CropTensor, GRID};
 use dynamo_rt_config::Config;
@@ -87,17 +87,7 @@ fn ours(scene: &str) -> Vec<(Recorded, f32)> {
     let rec = Recording::open(&dir, MetaOverrides::dynamo_grasp()).expect("open scene");
     let f = rec.load(0).expect("load scene");
     assert_eq!(f.meta.target_id, grasps[0].target);
-    let DepthData::Metres(depth) = &f.depth else {
-        panic!("sample depth is float metres")
-    };
-    let view = ImageView {
-        width: f.meta.width as usize,
-        height: f.meta.height as usize,
-        intrinsics: [f.meta.fx, f.meta.fy, f.meta.cx, f.meta.cy],
-        depth: MetresDepth(depth),
-        mask: &f.mask,
-        target_id: f.meta.target_id,
-    };
+    let view = common::metres_view(&f);
     let mut t: Box<CropTensor> = boxed_zeroed();
     crop(&view, &cfg.crop, &mut CropScratch::new(), &mut t).expect("crop");
     let params = SealParams::from_config(&cfg);

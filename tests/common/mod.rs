@@ -40,6 +40,13 @@ impl Isolation {
         ]
     }
 
+    /// `args` followed by [`Isolation::args`]: a dynamo command line in this isolation.
+    pub fn with(&self, args: &[&str]) -> Vec<String> {
+        let mut v: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        v.extend(self.args());
+        v
+    }
+
     /// A transport for the test's own ports.
     pub fn transport(&self) -> dynamo_pipeline::transport::Transport {
         dynamo_pipeline::transport::Transport::new(&self.prefix, &self.file_prefix)
@@ -219,5 +226,42 @@ impl AsRef<std::path::Path> for TempDir {
 impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Meta data of a small test recording frame: `w` x `h` pixels, fx = fy = 500 px, principal
+/// point at the centre, depth in 0.25 mm counts, target id 3, the arm at the home pose.
+pub fn test_frame_meta(w: u32, h: u32) -> dynamo_capture::recording::FrameMeta {
+    dynamo_capture::recording::FrameMeta {
+        width: w,
+        height: h,
+        fx: 500.0,
+        fy: 500.0,
+        cx: w as f32 / 2.0,
+        cy: h as f32 / 2.0,
+        depth_unit_m: 0.00025,
+        target_id: 3,
+        joint_positions_rad: dynamo_rt_config::DYNAMO_GRASP_HOME_POSE_RAD,
+        capture_time_ns: 0,
+        depth: String::new(),
+        mask: String::new(),
+    }
+}
+
+/// The crop stage's view of a recorded frame with depth in metres (the shared original
+/// samples).
+pub fn metres_view(
+    f: &dynamo_capture::recording::RecordedFrame,
+) -> dynamo_crop::ImageView<'_, dynamo_crop::MetresDepth<'_>> {
+    let dynamo_capture::recording::DepthData::Metres(depth) = &f.depth else {
+        panic!("sample depth is float metres")
+    };
+    dynamo_crop::ImageView {
+        width: f.meta.width as usize,
+        height: f.meta.height as usize,
+        intrinsics: [f.meta.fx, f.meta.fy, f.meta.cx, f.meta.cy],
+        depth: dynamo_crop::MetresDepth(depth),
+        mask: &f.mask,
+        target_id: f.meta.target_id,
     }
 }
