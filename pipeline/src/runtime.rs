@@ -35,6 +35,22 @@ pub const SOURCE_LINGER: Duration = Duration::from_secs(2);
 /// (microseconds when it is running), short against the 1 s stop.
 pub const SOURCE_LINGER_ON_STOP: Duration = Duration::from_millis(100);
 
+/// Before a publisher that sent frames closes: wait `linger` so that the subscribers take
+/// its last samples (iceoryx2#39, see [`SOURCE_LINGER`]), ending early on a stop request;
+/// if `stop` was already set when called, wait [`SOURCE_LINGER_ON_STOP`] regardless.
+pub fn linger_before_close(stop: &AtomicBool, linger: Duration) {
+    let stopped = stop.load(Ordering::Relaxed);
+    let wait = if stopped {
+        SOURCE_LINGER_ON_STOP
+    } else {
+        linger
+    };
+    let until = now_ns() + wait.as_nanos() as u64;
+    while (stopped || !stop.load(Ordering::Relaxed)) && now_ns() < until {
+        sleep_until_ns(until.min(now_ns() + STOP_POLL.as_nanos() as u64 / 5));
+    }
+}
+
 /// A processing stage: one input sample in, one output sample written in place.
 pub trait Stage {
     /// Input edge payload.
@@ -436,17 +452,7 @@ where
         }
         sequence += 1;
     }
-    // Keep the publisher alive until the frames sent are taken (see SOURCE_LINGER).
-    let stopped = stop.load(Ordering::Relaxed);
-    let linger = if stopped {
-        SOURCE_LINGER_ON_STOP
-    } else {
-        SOURCE_LINGER
-    };
-    let linger_until = now_ns() + linger.as_nanos() as u64;
-    while (stopped || !stop.load(Ordering::Relaxed)) && now_ns() < linger_until {
-        sleep_until_ns(now_ns() + STOP_POLL.as_nanos() as u64 / 5);
-    }
+    linger_before_close(stop, SOURCE_LINGER);
     if let Some(rec) = &mut intervals {
         rec.flush(
             now_ns(),

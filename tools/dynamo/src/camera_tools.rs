@@ -42,8 +42,8 @@ enum Pace {
     Hz(f64),
 }
 
-/// How long `dynamo replay` keeps its publisher after the last frame, ns.
-const LINGER_NS: u64 = 300_000_000;
+/// How long `dynamo replay` keeps its publisher after the last frame.
+const REPLAY_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
 
 /// `dynamo replay`
 pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
@@ -114,18 +114,8 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
     }
     // iceoryx2 withdraws a publisher's samples when it closes: give the subscribers a moment
     // to take the last ones (a one-frame replay would otherwise often deliver nothing, and a
-    // replay stopped by a signal lost the frames still in the pipeline's buffer). After a
-    // signal the wait is shorter but still taken: those frames count as sent.
-    let stopped = stop.load(Ordering::Relaxed);
-    let linger_until = now_ns()
-        + if stopped {
-            dynamo_pipeline::runtime::SOURCE_LINGER_ON_STOP.as_nanos() as u64
-        } else {
-            LINGER_NS
-        };
-    while now_ns() < linger_until && (stopped || !stop.load(Ordering::Relaxed)) {
-        sleep_until_ns(linger_until);
-    }
+    // replay stopped by a signal would lose the frames still in the pipeline's buffer).
+    dynamo_pipeline::runtime::linger_before_close(&stop, REPLAY_LINGER);
     eprintln!(
         "replayed {sent} frame(s) from {} into {}",
         a.dir.display(),
