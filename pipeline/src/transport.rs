@@ -595,19 +595,13 @@ impl PublisherTrackers {
                     }
                 }
                 self.publishers_seen += 1;
-                let i = self
+                // An empty slot, else the least recently seen publisher's.
+                let (i, _) = self
                     .slots
                     .iter()
-                    .position(Option::is_none)
-                    .unwrap_or_else(|| {
-                        let (i, _) = self
-                            .slots
-                            .iter()
-                            .enumerate()
-                            .min_by_key(|(_, s)| s.map_or(0, |(_, _, used)| used))
-                            .expect("TRACKED_PUBLISHERS > 0");
-                        i
-                    });
+                    .enumerate()
+                    .min_by_key(|(_, s)| s.map_or(0, |(_, _, used)| used))
+                    .expect("TRACKED_PUBLISHERS > 0");
                 if let Some((_, old, _)) = self.slots[i] {
                     self.retired_drops += old.drops;
                     self.retired_restarts += old.restarts;
