@@ -8,8 +8,12 @@ mod common;
 use common::*;
 
 fn hil(extra: &[&str]) -> (bool, serde_json::Value) {
+    hil_for("3", extra)
+}
+
+fn hil_for(seconds: &str, extra: &[&str]) -> (bool, serde_json::Value) {
     let iso = Isolation::new("hil");
-    let mut args: Vec<String> = ["hil", "--duration", "3", "--json"]
+    let mut args: Vec<String> = ["hil", "--duration", seconds, "--json"]
         .iter()
         .map(|s| s.to_string())
         .collect();
@@ -217,6 +221,111 @@ fn hil_executes_decisions_to_the_pregrasp_within_the_joint_limits() {
         assert!(e["servo_q_min"][k].as_f64().unwrap() >= lo[k], "{e}");
         assert!(e["servo_q_max"][k].as_f64().unwrap() <= hi[k], "{e}");
     }
+}
+
+/// The DYNAMO-GRASP push against the emulated arm and EPick: force mode along v from the
+/// pre-grasp, f_c while the object slides, the ramp once it rests, the seal when the push
+/// reaches the emulated cup's seal force, the retract with the object, the release; every
+/// pick's outcome in the picks log, joined to its decision by sequence number.
+#[test]
+fn hil_pushes_until_the_seal_and_logs_each_picks_outcome() {
+    let dir = TempDir::new("hil", "push");
+    let picks = dir.join("picks.jsonl");
+    let (ok, v) = hil_for(
+        "7",
+        &[
+            "--robot",
+            "rtde-emulator",
+            "--execute",
+            "--set",
+            "robot.execute=true",
+            "--gripper",
+            "epick-emulator",
+            "--picks",
+            picks.to_str().unwrap(),
+            "--set",
+            "pipeline.end_to_end_budget_us=500000",
+        ],
+    );
+    assert!(ok, "{v}");
+    let x = &v["bridge"]["execution"];
+    assert!(x["pushes"].as_u64().unwrap() >= 1, "{x}");
+    assert_eq!(x["targets_outside_limits"], 0, "{x}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&picks)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(
+        lines.len() as u64,
+        v["bridge"]["picks_logged"].as_u64().unwrap(),
+        "{x}"
+    );
+    let held: Vec<_> = lines.iter().filter(|p| p["outcome"] == "held").collect();
+    assert!(!held.is_empty(), "{lines:?}");
+    let cfg = dynamo_rt_config::Config::default();
+    let contact = dynamo_rtde::emulator::ContactModel::default();
+    let seal = dynamo_epick::emulator::EmulatorConfig::default().seal_force_n;
+    for p in held {
+        // The cup met the object at the pre-grasp's standoff (plus the spring's give at the
+        // contact threshold), the object slid its distance, the seal came at the cup's seal
+        // force within the ramp's limit, at the requested vacuum.
+        let c = p["contact_travel_m"].as_f64().unwrap();
+        assert!((c - cfg.reach.pregrasp_distance_m).abs() < 2e-3, "{p}");
+        let moved = p["moved_m"].as_f64().unwrap();
+        assert!((moved - contact.slide_m).abs() < 3e-3, "{p}");
+        let f = p["seal_force_n"].as_f64().unwrap();
+        assert!(f >= seal && f <= cfg.robot.push.max_force_n, "{p}");
+        assert!(
+            p["vacuum_kpa"].as_f64().unwrap() >= cfg.robot.push.hold_vacuum_kpa,
+            "{p}"
+        );
+        assert!(p["decision_sequence"].as_u64().is_some(), "{p}");
+    }
+    let e = &v["emulator"];
+    assert!(e["push_cycles"].as_u64().unwrap() > 100, "{e}");
+    assert!(
+        e["max_push_force_n"].as_f64().unwrap() <= 1.5 * cfg.robot.push.max_force_n,
+        "{e}"
+    );
+    let g = &v["gripper_emulator"];
+    assert!(g["seals"].as_u64().unwrap() >= 1, "{g}");
+    let link = &v["bridge"]["gripper"];
+    assert!(link["polls"].as_u64().unwrap() > 50, "{link}");
+    assert_eq!(link["faults"], serde_json::json!([]), "{link}");
+}
+
+/// A gripper fault (over-temperature, 1 s) early in the run: the push it meets aborts as
+/// `gripper_fault` (or, while idle, the decision waits as `gripper_not_ready`); afterwards
+/// picks resume.
+#[test]
+fn a_gripper_fault_is_a_named_abort_and_picks_resume() {
+    let (_, v) = hil_for(
+        "7",
+        &[
+            "--robot",
+            "rtde-emulator",
+            "--execute",
+            "--set",
+            "robot.execute=true",
+            "--gripper",
+            "epick-emulator",
+            "--fault",
+            "gripper-fault:8@0.8",
+            "--set",
+            "pipeline.end_to_end_budget_us=500000",
+        ],
+    );
+    let x = &v["bridge"]["execution"];
+    let named = x["aborted"].to_string().contains("gripper_fault")
+        || x["refused"].to_string().contains("gripper_not_ready");
+    assert!(named, "{x}");
+    assert!(x["outcomes"].to_string().contains("held"), "{x}");
+    assert_eq!(
+        v["run"]["frames"]["unaccounted"], 0,
+        "{}",
+        v["run"]["frames"]
+    );
 }
 
 /// Nothing moves the arm without both opt-ins, and never without RTDE.

@@ -3,7 +3,8 @@
 //! and servo targets written through input registers that the emulated arm follows.
 
 use dynamo_rtde::emulator::{
-    sine_position, EmulatorConfig, Motion, CYCLE_S, SERVO_INPUTS, SERVO_WATCHDOG,
+    sine_position, ContactModel, EmulatorConfig, Motion, CYCLE_S, MODE_PUSH, SERVO_INPUTS,
+    SERVO_WATCHDOG,
 };
 use dynamo_rtde::protocol::Value;
 use dynamo_rtde::variables::safety_status;
@@ -181,6 +182,7 @@ fn servo_targets_in_input_registers_are_followed_within_the_speed_limit() {
     let target = [0.1, -1.5, 1.5, -1.6, -1.5, 0.05];
     let mut values: Vec<Value> = target.iter().map(|q| Value::F64(*q)).collect();
     values.extend([Value::I32(1), Value::I32(1)]);
+    values.extend([Value::F64(0.0); 5]);
     c.send_inputs(&inputs, &values).unwrap();
     // 0.1 rad at 1 rad/s: 50 cycles; read until there (bounded by packages, not time).
     let mut reached = None;
@@ -214,6 +216,7 @@ fn servo_targets_in_input_registers_are_followed_within_the_speed_limit() {
     moved[0] += 0.05;
     let mut values: Vec<Value> = moved.iter().map(|q| Value::F64(*q)).collect();
     values.extend([Value::I32(0), Value::I32(2)]);
+    values.extend([Value::F64(0.0); 5]);
     c.send_inputs(&inputs, &values).unwrap();
     for _ in 0..100 {
         let s = sample(&mut c, T).unwrap();
@@ -222,4 +225,42 @@ fn servo_targets_in_input_registers_are_followed_within_the_speed_limit() {
             "held while servo is off"
         );
     }
+}
+
+/// Force mode (mode 2): the flange moves along the push direction only, through free space
+/// to the object's surface, the object slides, and the force settles at the commanded push;
+/// `actual_TCP_force` reports the reaction and the shared cup force the same magnitude.
+#[test]
+fn force_mode_pushes_along_the_direction_until_the_force_is_reached() {
+    let cfg = EmulatorConfig::holding(HOME);
+    let kin = cfg.kinematics;
+    let emu = RtdeEmulator::start("127.0.0.1:0", cfg).unwrap();
+    let mut c = streaming(&emu);
+    let inputs = c.setup_inputs(&SERVO_INPUTS, T).unwrap();
+    let start = kin.fk(&HOME);
+    let v = start.rotation * nalgebra::Vector3::z(); // along the tool
+    let push_n = 10.0;
+    let mut values: Vec<Value> = HOME.iter().map(|q| Value::F64(*q)).collect();
+    values.extend([Value::I32(MODE_PUSH), Value::I32(1)]);
+    values.extend([v.x, v.y, v.z, push_n, 0.15].map(Value::F64));
+    let mut last = ControllerSample::default();
+    // 2 s of packages, the heartbeat input every 10 ms against the watchdog.
+    for i in 0..1000 {
+        if i % 5 == 0 {
+            values[7] = Value::I32(i);
+            c.send_inputs(&inputs, &values).unwrap();
+        }
+        last = sample(&mut c, T).unwrap();
+    }
+    let contact = ContactModel::default();
+    let moved = kin.fk(&last.actual_q).translation.vector - start.translation.vector;
+    let along = moved.dot(&v);
+    let expected = contact.surface_m + contact.slide_m + push_n / contact.stiffness_n_per_m;
+    assert!((along - expected).abs() < 1e-4, "{along} vs {expected}");
+    assert!((moved - v * along).norm() < 1e-6, "off the line: {moved:?}");
+    let f = nalgebra::Vector3::new(last.tcp_force[0], last.tcp_force[1], last.tcp_force[2]);
+    assert!((-f.dot(&v) - push_n).abs() < 0.01, "{f:?}");
+    let cup = f64::from_bits(emu.cup_force().load(Ordering::Relaxed));
+    assert!((cup - push_n).abs() < 0.01, "{cup}");
+    assert!(emu.stats().push_cycles > 500);
 }

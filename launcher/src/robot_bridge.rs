@@ -11,14 +11,19 @@
 //!
 //! With execution on ([`crate::execution`], opt-in), the same connection also writes the
 //! servo program's input registers every cycle: `input_double_register_0..5` the joint
-//! target, `input_int_register_0` 1 to servo (0: hold), `input_int_register_1` a heartbeat
-//! the program's RTDE watchdog checks (tools/robot/dynamo_servo.script).
+//! target, `input_int_register_0` the mode (0 hold, 1 servo, 2 push in force mode),
+//! `input_int_register_1` a heartbeat the program's RTDE watchdog checks,
+//! `input_double_register_6..10` the push's direction, force and speed limit
+//! (tools/robot/dynamo_servo.script). With `robot.gripper` set, an [`EpickLink`] thread
+//! keeps the gripper's status fresh for the executor and takes its vacuum requests; each
+//! finished pick's [`PickOutcome`] goes, as one JSON line, to the picks log.
 
-use crate::execution::{ExecutionStats, Executor, Servo};
+use crate::execution::{ExecutionStats, Executor, PickOutcome, Servo};
+use dynamo_epick::client::{EpickLink, LinkStats, UR_TOOL_SOCKET_PORT};
 use dynamo_pipeline::frames::{GraspDecision, RobotState};
 use dynamo_pipeline::rt::now_ns;
 use dynamo_pipeline::transport::Transport;
-use dynamo_rtde::emulator::SERVO_INPUTS;
+use dynamo_rtde::emulator::{MODE_HOLD, MODE_PUSH, MODE_SERVO, SERVO_INPUTS};
 use dynamo_rtde::protocol::Value;
 use dynamo_rtde::{ClockMap, ControllerSample, RtdeClient, RtdeError, STATE_VARIABLES};
 use serde::Serialize;
@@ -62,6 +67,10 @@ pub struct BridgeStats {
     pub mapped_after_reception: u64,
     /// Execution's tally (with `robot.execute` and `--execute`).
     pub execution: Option<ExecutionStats>,
+    /// The gripper link's tally (with `robot.gripper`).
+    pub gripper: Option<LinkStats>,
+    /// Picks finished (each one JSON line in the picks log, when one is written).
+    pub picks_logged: u64,
 }
 
 impl BridgeStats {
@@ -95,13 +104,27 @@ pub struct RobotBridge {
 impl RobotBridge {
     /// Start bridging the controller at `addr` (host:port) onto `transport`'s `robot_state`
     /// (the service is opened on the bridge's thread before this returns). With `execute`,
-    /// grasp decisions are executed on the arm: the caller has checked the opt-in.
+    /// grasp decisions are executed on the arm: the caller has checked the opt-in; its
+    /// `robot.gripper` names the gripper, and each pick's outcome is appended to `picks_log`
+    /// (JSON lines) if given.
     pub fn start(
         transport: &Transport,
         addr: &str,
         execute: Option<&dynamo_rt_config::Config>,
+        picks_log: Option<&std::path::Path>,
     ) -> anyhow::Result<Self> {
         let execute = execute.cloned();
+        let gripper = match execute.as_ref().map(|c| c.robot.gripper.as_str()) {
+            Some(url) if !url.is_empty() => Some(
+                EpickLink::start(&gripper_address(url)?, Duration::from_millis(10))
+                    .map_err(|e| anyhow::anyhow!("starting the gripper link: {e}"))?,
+            ),
+            _ => None,
+        };
+        let picks = match picks_log {
+            Some(path) => Some(PicksLog::create(path)?),
+            None => None,
+        };
         let stop = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(Mutex::new(BridgeStats {
             controller: addr.to_string(),
@@ -133,9 +156,22 @@ impl RobotBridge {
                     Ok((_node, mut publisher, decisions)) => {
                         let _ = ready_tx.send(Ok(()));
                         let mut exec = executor.as_mut().zip(decisions.as_ref());
-                        bridge_loop(&addr, &mut publisher, &mut exec, &s, &st);
+                        let mut io = ExecutionIo {
+                            gripper: gripper.as_ref(),
+                            picks: picks.as_ref(),
+                            logged: 0,
+                        };
+                        bridge_loop(&addr, &mut publisher, &mut exec, &mut io, &s, &st);
+                        let mut stats = lock(&st);
                         if let Some(e) = &executor {
-                            lock(&st).execution = Some(e.summary());
+                            stats.execution = Some(e.summary());
+                        }
+                        stats.picks_logged = io.logged;
+                        drop(stats);
+                        let link = gripper.map(EpickLink::stop);
+                        lock(&st).gripper = link;
+                        if let Some(p) = picks {
+                            p.close();
                         }
                     }
                     Err(e) => {
@@ -201,10 +237,66 @@ type Execution<'a> = Option<(
     &'a dynamo_pipeline::transport::EdgeSubscriber<GraspDecision>,
 )>;
 
+/// The executor's gripper and picks log.
+struct ExecutionIo<'a> {
+    gripper: Option<&'a EpickLink>,
+    picks: Option<&'a PicksLog>,
+    logged: u64,
+}
+
+/// `epick://HOST[:PORT]` -> `HOST:PORT` (the UR tool socket's port by default).
+pub fn gripper_address(url: &str) -> anyhow::Result<String> {
+    let rest = url
+        .strip_prefix("epick://")
+        .ok_or_else(|| anyhow::anyhow!("robot.gripper {url:?}: expected epick://HOST[:PORT]"))?;
+    if rest.is_empty() {
+        anyhow::bail!("robot.gripper {url:?}: no host");
+    }
+    Ok(if rest.contains(':') {
+        rest.to_string()
+    } else {
+        format!("{rest}:{UR_TOOL_SOCKET_PORT}")
+    })
+}
+
+/// The picks log: a writer thread appending one JSON line per finished pick, so the 500 Hz
+/// loop never waits on the disk; a full queue (64 picks behind) drops and counts.
+struct PicksLog {
+    tx: crossbeam_channel::Sender<PickOutcome>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+impl PicksLog {
+    fn create(path: &std::path::Path) -> anyhow::Result<Self> {
+        use std::io::Write;
+        let file = std::fs::File::create(path)
+            .map_err(|e| anyhow::anyhow!("picks log {}: {e}", path.display()))?;
+        let (tx, rx) = crossbeam_channel::bounded::<PickOutcome>(64);
+        let thread = std::thread::Builder::new()
+            .name("dynamo-picks-log".into())
+            .spawn(move || {
+                let mut w = std::io::BufWriter::new(file);
+                for pick in rx {
+                    if let Ok(line) = serde_json::to_string(&pick) {
+                        let _ = writeln!(w, "{line}");
+                        let _ = w.flush();
+                    }
+                }
+            })?;
+        Ok(Self { tx, thread })
+    }
+
+    fn close(self) {
+        drop(self.tx);
+        let _ = self.thread.join();
+    }
+}
+
 fn bridge_loop(
     addr: &str,
     publisher: &mut dynamo_pipeline::transport::EdgePublisher<RobotState>,
     exec: &mut Execution<'_>,
+    io: &mut ExecutionIo<'_>,
     stop: &AtomicBool,
     stats: &Mutex<BridgeStats>,
 ) {
@@ -217,6 +309,7 @@ fn bridge_loop(
             addr,
             publisher,
             exec,
+            io,
             stop,
             stats,
             &mut clock,
@@ -225,6 +318,7 @@ fn bridge_loop(
         );
         if let Some((e, _)) = exec {
             e.connection_ended(result.is_err());
+            log_finished_picks(e, io);
             lock(stats).execution = Some(e.summary());
         }
         if let Err(e) = result {
@@ -247,6 +341,7 @@ fn stream(
     addr: &str,
     publisher: &mut dynamo_pipeline::transport::EdgePublisher<RobotState>,
     exec: &mut Execution<'_>,
+    io: &mut ExecutionIo<'_>,
     stop: &AtomicBool,
     stats: &Mutex<BridgeStats>,
     clock: &mut ClockMap,
@@ -260,7 +355,7 @@ fn stream(
         None => None,
     };
     c.start(SETUP_TIMEOUT)?;
-    let mut servo_values = [Value::F64(0.0); 8];
+    let mut servo_values = [Value::F64(0.0); SERVO_INPUTS.len()];
     let mut heartbeat = 0i32;
     let mut last_decision: Option<u64> = None;
     {
@@ -310,25 +405,50 @@ fn stream(
             Err(_) => false,
         };
         if let (Some((executor, decisions)), Some(inputs)) = (exec.as_mut(), &inputs) {
+            let reading = io.gripper.and_then(EpickLink::latest);
             // A new decision is offered once; the executor refuses it unless idle and safe.
             if let Ok(Some(d)) = decisions.latest() {
                 let seq = d.user_header().sequence;
                 if last_decision != Some(seq) {
                     last_decision = Some(seq);
-                    let _ = executor.offer(d.payload(), d.user_header().capture_time_ns, &s);
+                    let _ = executor.offer(
+                        d.payload(),
+                        seq,
+                        d.user_header().capture_time_ns,
+                        &s,
+                        reading,
+                    );
                 }
             }
-            let servo = executor.step(&s, received_ns).unwrap_or(Servo::Off);
-            let (target, on) = match servo {
-                Servo::Target(q) => (q, 1),
-                Servo::Off => (s.actual_q, 0),
+            let servo = executor
+                .step(&s, received_ns, reading)
+                .unwrap_or(Servo::Off);
+            if let (Some(r), Some(g)) = (executor.take_gripper_request(), io.gripper) {
+                g.post(&r);
+            }
+            log_finished_picks(executor, io);
+            let (target, mode, push) = match servo {
+                Servo::Target(q) => (q, MODE_SERVO, [0.0; 5]),
+                Servo::Push {
+                    direction: d,
+                    force_n,
+                    speed_m_s,
+                } => (
+                    s.actual_q,
+                    MODE_PUSH,
+                    [d[0], d[1], d[2], force_n, speed_m_s],
+                ),
+                Servo::Off => (s.actual_q, MODE_HOLD, [0.0; 5]),
             };
             for k in 0..6 {
                 servo_values[k] = Value::F64(target[k]);
             }
             heartbeat = heartbeat.wrapping_add(1);
-            servo_values[6] = Value::I32(on);
+            servo_values[6] = Value::I32(mode);
             servo_values[7] = Value::I32(heartbeat);
+            for k in 0..5 {
+                servo_values[8 + k] = Value::F64(push[k]);
+            }
             c.send_inputs(inputs, &servo_values)?;
         }
         let mut st = lock(stats);
@@ -340,4 +460,14 @@ fn stream(
         st.clock_drift_ppm = clock.drift_ppm();
     }
     Ok(())
+}
+
+/// Hand the picks finished since the last call to the picks log.
+fn log_finished_picks(executor: &Executor, io: &mut ExecutionIo<'_>) {
+    if executor.picks_finished > io.logged {
+        io.logged = executor.picks_finished;
+        if let Some(log) = io.picks {
+            let _ = log.tx.try_send(executor.last_outcome().clone());
+        }
+    }
 }

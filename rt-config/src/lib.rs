@@ -12,7 +12,7 @@ pub mod files;
 mod robot;
 
 pub use cell::*;
-pub use robot::{DhParams, RobotConfig, UrModel, JOINT_COUNT};
+pub use robot::{DhParams, PushConfig, RobotConfig, UrModel, JOINT_COUNT};
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;

@@ -142,6 +142,96 @@ pub struct RobotConfig {
     /// While executing: the arm farther than this from the last servo target (any joint)
     /// aborts the motion, rad.
     pub max_tracking_error_rad: f64,
+    /// The suction gripper executing the grasp: `""` none (a motion then ends at the
+    /// pre-grasp), `epick://HOST[:PORT]` a Robotiq EPick over Modbus RTU on a TCP byte stream
+    /// (the UR tool connector's RS485 socket, port 54321 by default).
+    pub gripper: String,
+    /// The DYNAMO-GRASP push, with a gripper.
+    pub push: PushConfig,
+}
+
+/// The DYNAMO-GRASP push (thesis ch. 3): from the pre-grasp along the approach v in force
+/// mode, a constant force while the object moves under the cup, then a ramp until the
+/// gripper reports the seal, then the retract out of the bin. Defaults follow the
+/// simulator's controller (tools/sim: approach speed, push force, ramp, its limit).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PushConfig {
+    /// The constant push force f_c while the object moves, N.
+    pub contact_force_n: f64,
+    /// Speed limit along v in force mode, m/s.
+    pub speed_m_s: f64,
+    /// Once the object stands still (slower than `still_speed_m_s` along v), the force
+    /// rises at this rate, N/s...
+    pub ramp_n_per_s: f64,
+    /// ... up to this, N; a measured push force above it by 50 % aborts (excess force).
+    pub max_force_n: f64,
+    /// The object counts as still below this speed along v, m/s.
+    pub still_speed_m_s: f64,
+    /// No seal this long after the push began aborts it, s.
+    pub timeout_s: f64,
+    /// Travel past the decided grasp point that aborts the push (the object is not where it
+    /// was seen, or slid away), m.
+    pub max_overtravel_m: f64,
+    /// Outside the push (approach, retract), a TCP force above this aborts the motion
+    /// (unexpected contact), N.
+    pub max_free_force_n: f64,
+    /// Vacuum the gripper regulates to, kPa below atmosphere.
+    pub vacuum_kpa: f64,
+    /// An object counts as held above this vacuum, kPa.
+    pub hold_vacuum_kpa: f64,
+    /// A gripper status older than this is a gripper fault, ms.
+    pub max_gripper_age_ms: f64,
+}
+
+impl Default for PushConfig {
+    fn default() -> Self {
+        Self {
+            contact_force_n: 3.0,
+            speed_m_s: 0.15,
+            ramp_n_per_s: 30.0,
+            max_force_n: 30.0,
+            still_speed_m_s: 0.005,
+            timeout_s: 4.0,
+            max_overtravel_m: 0.03,
+            max_free_force_n: 25.0,
+            vacuum_kpa: 60.0,
+            hold_vacuum_kpa: 15.0,
+            max_gripper_age_ms: 100.0,
+        }
+    }
+}
+
+impl PushConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let range = |name: &str, v: f64, lo: f64, hi: f64| {
+            if v.is_finite() && v > lo && v <= hi {
+                Ok(())
+            } else {
+                Err(invalid(
+                    format!("robot.push.{name}"),
+                    v,
+                    format!("must be in ({lo}, {hi}]"),
+                ))
+            }
+        };
+        range("contact_force_n", self.contact_force_n, 0.0, 50.0)?;
+        range("speed_m_s", self.speed_m_s, 0.0, 0.25)?;
+        range("ramp_n_per_s", self.ramp_n_per_s, 0.0, 200.0)?;
+        range("max_force_n", self.max_force_n, self.contact_force_n, 100.0)?;
+        range("still_speed_m_s", self.still_speed_m_s, 0.0, 0.1)?;
+        range("timeout_s", self.timeout_s, 0.0, 30.0)?;
+        range("max_overtravel_m", self.max_overtravel_m, 0.0, 0.2)?;
+        range("max_free_force_n", self.max_free_force_n, 0.0, 150.0)?;
+        range("vacuum_kpa", self.vacuum_kpa, 0.0, 99.0)?;
+        range(
+            "hold_vacuum_kpa",
+            self.hold_vacuum_kpa,
+            0.0,
+            self.vacuum_kpa,
+        )?;
+        range("max_gripper_age_ms", self.max_gripper_age_ms, 0.0, 5000.0)
+    }
 }
 
 impl Default for RobotConfig {
@@ -159,6 +249,8 @@ impl Default for RobotConfig {
             max_state_age_ms: 50.0,
             execute: false,
             max_tracking_error_rad: 0.05,
+            gripper: String::new(),
+            push: PushConfig::default(),
         }
     }
 }
@@ -185,6 +277,17 @@ impl RobotConfig {
     }
 
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        self.push.validate()?;
+        if !(self.gripper.is_empty()
+            || self.gripper.starts_with("epick://")
+            || self.gripper == "epick-emulator")
+        {
+            return Err(invalid(
+                "robot.gripper",
+                &self.gripper,
+                "must be \"\", epick://HOST[:PORT] or epick-emulator (dynamo hil)",
+            ));
+        }
         if !(self.max_state_age_ms > 0.0 && self.max_state_age_ms <= 10_000.0) {
             return Err(invalid(
                 "robot.max_state_age_ms",

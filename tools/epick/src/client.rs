@@ -317,6 +317,15 @@ impl EpickLink {
     pub fn stats(&self) -> LinkStats {
         self.stats.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
+
+    /// Stop and join; the final tally (with the exchange times).
+    pub fn stop(mut self) -> LinkStats {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.stats()
+    }
 }
 
 impl Drop for EpickLink {

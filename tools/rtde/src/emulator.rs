@@ -9,12 +9,24 @@
 //! targets, rad), `input_int_register_0` = 1 to servo, `input_int_register_1` a heartbeat; the
 //! emulated joints move toward the targets at most `max_joint_speed_rad_s`, and stop servoing
 //! after [`SERVO_WATCHDOG`] without an input package. Variables without a model read as zero.
+//!
+//! Force mode (the DYNAMO-GRASP push): `input_int_register_0` = 2 with the push direction
+//! in `input_double_register_6..8` (base frame), the force in `_9` (N) and the speed limit
+//! in `_10` (m/s), as the servo program's `force_mode` takes them. The emulated arm moves
+//! the flange along the direction (inverse kinematics every cycle) with an admittance law
+//! (speed = gain * (force wanted - force felt), within the limit) against a [`ContactModel`]:
+//! free travel to the object's surface, then a spring that is the cup and the object,
+//! the object sliding while pushed harder than its friction until it meets support. The
+//! force felt is reported in `actual_TCP_force` (the reaction on the tool, base frame) and
+//! in [`RtdeEmulator::cup_force`], which an emulated gripper reads to decide its seal.
 
 use crate::protocol::{
     split_package, write_package, Command, ControllerVersion, FieldType, Recipe, TextMessage,
     Value, PROTOCOL_VERSION,
 };
 use crate::variables::{input_type, output_type, robot_mode, safety_status};
+use dynamo_geometry::kinematics::UrKinematics;
+use nalgebra::{Translation3, Vector3};
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
@@ -25,9 +37,10 @@ use std::time::{Duration, Instant};
 pub const CYCLE_S: f64 = 0.002;
 
 /// The servo program's input registers (tools/robot/dynamo_servo.script), in the order the
-/// robot bridge's input recipe sends them: joint target 0..5 (rad), servo on (1) or hold
-/// (0), heartbeat.
-pub const SERVO_INPUTS: [&str; 8] = [
+/// robot bridge's input recipe sends them: joint target 0..5 (rad), the mode ([`MODE_HOLD`],
+/// [`MODE_SERVO`], [`MODE_PUSH`]), a heartbeat, the push direction (base frame, unit), the
+/// push force (N) and the push's speed limit (m/s).
+pub const SERVO_INPUTS: [&str; 13] = [
     "input_double_register_0",
     "input_double_register_1",
     "input_double_register_2",
@@ -36,7 +49,47 @@ pub const SERVO_INPUTS: [&str; 8] = [
     "input_double_register_5",
     "input_int_register_0",
     "input_int_register_1",
+    "input_double_register_6",
+    "input_double_register_7",
+    "input_double_register_8",
+    "input_double_register_9",
+    "input_double_register_10",
 ];
+
+/// `input_int_register_0`: hold still (and leave force mode).
+pub const MODE_HOLD: i32 = 0;
+/// `input_int_register_0`: servo to the joint target.
+pub const MODE_SERVO: i32 = 1;
+/// `input_int_register_0`: push along the direction in force mode.
+pub const MODE_PUSH: i32 = 2;
+
+/// What the emulated cup meets when it pushes (see the module doc).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactModel {
+    /// Travel from where the push began to the object's surface, m (the pre-grasp's
+    /// standoff, `reach.pregrasp_distance_m`).
+    pub surface_m: f64,
+    /// Stiffness of the cup's bellows and the object, N/m.
+    pub stiffness_n_per_m: f64,
+    /// The object slides while pushed harder than this, N.
+    pub slide_force_n: f64,
+    /// ... until it has slid this far and meets support, m.
+    pub slide_m: f64,
+}
+
+impl Default for ContactModel {
+    fn default() -> Self {
+        Self {
+            surface_m: 0.07,
+            stiffness_n_per_m: 2000.0,
+            slide_force_n: 2.0,
+            slide_m: 0.015,
+        }
+    }
+}
+
+/// Force mode's admittance: m/s of speed per newton of force error.
+const ADMITTANCE_M_S_PER_N: f64 = 0.1;
 
 /// How the emulated arm moves when not servoing.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,7 +107,7 @@ pub enum Motion {
 }
 
 /// The emulated controller.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy)]
 pub struct EmulatorConfig {
     /// Joint positions at start, rad.
     pub home_q: [f64; 6],
@@ -67,6 +120,10 @@ pub struct EmulatorConfig {
     /// The controller clock's rate error against the host's, parts per million (a real
     /// controller's crystal drifts; the client's clock mapping must absorb it).
     pub clock_drift_ppm: f64,
+    /// The arm's kinematics (force mode moves the flange in Cartesian space).
+    pub kinematics: UrKinematics,
+    /// What a push meets.
+    pub contact: ContactModel,
 }
 
 impl EmulatorConfig {
@@ -83,6 +140,8 @@ impl EmulatorConfig {
                 build: 0,
             },
             clock_drift_ppm: 0.0,
+            kinematics: UrKinematics::new(dynamo_rt_config::UrModel::Ur16e.dh()),
+            contact: ContactModel::default(),
         }
     }
 }
@@ -105,6 +164,8 @@ pub struct Faults {
     pub protective_stop: AtomicBool,
     /// `robot_mode` override (-2: none).
     pub robot_mode: AtomicI32,
+    /// An external force on the tool (a collision), N along base -z, f64 bits; 0: none.
+    pub external_force_n: AtomicU64,
 }
 
 /// Without an input package for this long, servoing stops (the servo program's RTDE
@@ -133,6 +194,10 @@ pub struct EmulatorStats {
     pub watchdog_stops: u64,
     /// The latest joint positions, rad.
     pub q: [f64; 6],
+    /// Control cycles in force mode.
+    pub push_cycles: u64,
+    /// Largest push force felt, N.
+    pub max_push_force_n: f64,
 }
 
 /// A running emulator; dropped: stopped.
@@ -141,6 +206,7 @@ pub struct RtdeEmulator {
     stop: Arc<AtomicBool>,
     faults: Arc<Faults>,
     stats: Arc<Mutex<EmulatorStats>>,
+    cup_force: Arc<AtomicU64>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -161,15 +227,22 @@ impl RtdeEmulator {
             servo_q_max: [f64::NEG_INFINITY; 6],
             ..Default::default()
         }));
-        let (s, f, st) = (Arc::clone(&stop), Arc::clone(&faults), Arc::clone(&stats));
+        let cup_force = Arc::new(AtomicU64::new(0f64.to_bits()));
+        let (s, f, st, cf) = (
+            Arc::clone(&stop),
+            Arc::clone(&faults),
+            Arc::clone(&stats),
+            Arc::clone(&cup_force),
+        );
         let thread = std::thread::Builder::new()
             .name("dynamo-rtde-emulator".into())
-            .spawn(move || serve(listener, cfg, &s, &f, &st))?;
+            .spawn(move || serve(listener, cfg, &s, &f, &st, &cf))?;
         Ok(Self {
             addr,
             stop,
             faults,
             stats,
+            cup_force,
             thread: Some(thread),
         })
     }
@@ -188,6 +261,11 @@ impl RtdeEmulator {
     pub fn stats(&self) -> EmulatorStats {
         *self.stats.lock().unwrap_or_else(|e| e.into_inner())
     }
+
+    /// The push force on the cup, N as f64 bits (for an emulated gripper's seal).
+    pub fn cup_force(&self) -> Arc<AtomicU64> {
+        Arc::clone(&self.cup_force)
+    }
 }
 
 impl Drop for RtdeEmulator {
@@ -205,12 +283,15 @@ fn serve(
     stop: &AtomicBool,
     faults: &Faults,
     stats: &Mutex<EmulatorStats>,
+    cup_force: &AtomicU64,
 ) {
     // The arm keeps its state across connections, as a controller's does.
     let mut arm = Arm {
         q: cfg.home_q,
         qd: [0.0; 6],
         target_q: cfg.home_q,
+        push: None,
+        force_n: 0.0,
     };
     let epoch = Instant::now();
     let mut pending = None;
@@ -225,7 +306,7 @@ fn serve(
                 faults.drop_connection.store(false, Ordering::Relaxed);
                 // A newer client replaces the current one (the emulator serves one at a time).
                 pending = Session::new(stream, &cfg, epoch)
-                    .run(&mut arm, &listener, stop, faults, stats)
+                    .run(&mut arm, &listener, stop, faults, stats, cup_force)
                     .unwrap_or(None);
             }
             Err(e) if e.kind() == ErrorKind::WouldBlock => {
@@ -240,6 +321,37 @@ struct Arm {
     q: [f64; 6],
     qd: [f64; 6],
     target_q: [f64; 6],
+    /// The push under way (or the contact it left), if any.
+    push: Option<Push>,
+    /// The push force felt, N.
+    force_n: f64,
+}
+
+/// A push's geometry: where it began, along which direction, how far the object has slid.
+#[derive(Debug, Clone, Copy)]
+struct Push {
+    start_m: Vector3<f64>,
+    direction: Vector3<f64>,
+    slid_m: f64,
+}
+
+impl Push {
+    /// The force felt with the flange at `flange_m`; the object slides on while pushed
+    /// harder than its friction.
+    fn force(&mut self, c: &ContactModel, flange_m: &Vector3<f64>) -> f64 {
+        let travel = (flange_m - self.start_m).dot(&self.direction);
+        let mut press = travel - c.surface_m - self.slid_m;
+        if press > 0.0 && self.slid_m < c.slide_m {
+            let spring = c.stiffness_n_per_m * press;
+            if spring > c.slide_force_n {
+                let slide =
+                    ((spring - c.slide_force_n) / c.stiffness_n_per_m).min(c.slide_m - self.slid_m);
+                self.slid_m += slide;
+                press -= slide;
+            }
+        }
+        c.stiffness_n_per_m * press.max(0.0)
+    }
 }
 
 /// The names of a setup request (`,`-joined; ur_rtde ends the list with a comma, which
@@ -319,6 +431,7 @@ impl<'a> Session<'a> {
         stop: &AtomicBool,
         faults: &Faults,
         stats: &Mutex<EmulatorStats>,
+        cup_force: &AtomicU64,
     ) -> std::io::Result<Option<TcpStream>> {
         let mut cycle: u64 = 0;
         let mut next = Instant::now();
@@ -348,6 +461,7 @@ impl<'a> Session<'a> {
             // One control cycle.
             let t_s = self.controller_time_s();
             self.step(arm, t_s, faults, stats);
+            cup_force.store(arm.force_n.to_bits(), Ordering::Relaxed);
             if faults.malformed.swap(false, Ordering::Relaxed) {
                 self.stream.write_all(&[0, 1, b'U'])?;
             }
@@ -395,16 +509,19 @@ impl<'a> Session<'a> {
     fn step(&mut self, arm: &mut Arm, t_s: f64, faults: &Faults, stats: &Mutex<EmulatorStats>) {
         let previous = arm.q;
         let stopped = faults.protective_stop.load(Ordering::Relaxed);
-        if self.int_regs[0] == 1 && self.last_input.elapsed() > SERVO_WATCHDOG {
+        if self.int_regs[0] != MODE_HOLD && self.last_input.elapsed() > SERVO_WATCHDOG {
             self.int_regs[0] = 0;
             stats
                 .lock()
                 .unwrap_or_else(|e| e.into_inner())
                 .watchdog_stops += 1;
         }
-        let servo = self.int_regs[0] == 1;
+        let servo = self.int_regs[0] == MODE_SERVO;
+        let pushing = self.int_regs[0] == MODE_PUSH;
         if stopped {
             arm.qd = [0.0; 6];
+        } else if pushing {
+            self.push_step(arm);
         } else if servo {
             let max_step = self.cfg.max_joint_speed_rad_s * CYCLE_S;
             for k in 0..6 {
@@ -431,8 +548,23 @@ impl<'a> Session<'a> {
             arm.qd = [0.0; 6];
             arm.target_q = arm.q;
         }
+        // The contact a push made lasts until the arm has backed out of it.
+        let flange = self.cfg.kinematics.fk(&arm.q).translation.vector;
+        arm.force_n = match arm.push.as_mut() {
+            Some(p) if (flange - p.start_m).dot(&p.direction) >= 0.0 => {
+                p.force(&self.cfg.contact, &flange)
+            }
+            _ => {
+                arm.push = None;
+                0.0
+            }
+        };
         let mut s = stats.lock().unwrap_or_else(|e| e.into_inner());
-        if servo && !stopped {
+        if pushing && !stopped {
+            s.push_cycles += 1;
+            s.max_push_force_n = s.max_push_force_n.max(arm.force_n);
+        }
+        if (servo || pushing) && !stopped {
             s.servo_cycles += 1;
             let step = arm
                 .q
@@ -447,6 +579,56 @@ impl<'a> Session<'a> {
             }
         }
         s.q = arm.q;
+    }
+
+    /// One force-mode cycle: the flange moves along the push direction at the admittance
+    /// law's speed, through inverse kinematics from the current joints.
+    fn push_step(&mut self, arm: &mut Arm) {
+        let kin = &self.cfg.kinematics;
+        let raw = Vector3::new(
+            self.double_regs[6],
+            self.double_regs[7],
+            self.double_regs[8],
+        );
+        let Some(direction) = raw.try_normalize(1e-9) else {
+            arm.qd = [0.0; 6];
+            return;
+        };
+        let pose = kin.fk(&arm.q);
+        let same = arm
+            .push
+            .is_some_and(|p| (p.direction - direction).norm() < 1e-6);
+        if !same {
+            arm.push = Some(Push {
+                start_m: pose.translation.vector,
+                direction,
+                slid_m: 0.0,
+            });
+        }
+        let (wanted_n, limit) = (self.double_regs[9], self.double_regs[10].abs());
+        let speed = (ADMITTANCE_M_S_PER_N * (wanted_n - arm.force_n)).clamp(-limit, limit);
+        let moved = Translation3::from(direction * speed * CYCLE_S) * pose;
+        let previous = arm.q;
+        // The IK solution nearest the current joints (each joint unwrapped next to it): the
+        // arm's branch, never a jump to another.
+        let near = |s: &[f64; 6]| -> [f64; 6] {
+            std::array::from_fn(|k| {
+                previous[k] + dynamo_geometry::kinematics::wrap_pi(s[k] - previous[k])
+            })
+        };
+        let distance =
+            |q: &[f64; 6]| -> f64 { q.iter().zip(&previous).map(|(a, b)| (a - b).abs()).sum() };
+        let best = kin.ik(&moved, arm.q[5]).ok().and_then(|sols| {
+            sols.as_slice()
+                .iter()
+                .map(near)
+                .min_by(|a, b| distance(a).total_cmp(&distance(b)))
+        });
+        if let Some(q) = best {
+            arm.q = q;
+        }
+        arm.qd = std::array::from_fn(|k| (arm.q[k] - previous[k]) / CYCLE_S);
+        arm.target_q = arm.q;
     }
 
     fn output_value(
@@ -476,6 +658,12 @@ impl<'a> Session<'a> {
                 })
             }
             "runtime_state" => Value::U32(2), // playing
+            "actual_TCP_force" => {
+                let d = arm.push.map_or(Vector3::zeros(), |p| p.direction);
+                let external = f64::from_bits(faults.external_force_n.load(Ordering::Relaxed));
+                let f = -d * arm.force_n - Vector3::z() * external;
+                Value::V6([f.x, f.y, f.z, 0.0, 0.0, 0.0])
+            }
             "speed_scaling" | "target_speed_fraction" => Value::F64(1.0),
             n => {
                 if let Some(k) = n

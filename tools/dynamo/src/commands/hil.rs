@@ -49,6 +49,14 @@ pub struct HilArgs {
     /// the motion to the pre-grasp, servoed at 500 Hz. Off by default.
     #[arg(long)]
     execute: bool,
+    /// With --execute: the suction gripper, `epick://HOST[:PORT]` or `epick-emulator` (an
+    /// emulated EPick whose seal follows the emulated arm's push force; needs `--robot
+    /// rtde-emulator`). Sets robot.gripper.
+    #[arg(long)]
+    gripper: Option<String>,
+    /// With --execute: append each pick's outcome to this file, one JSON line per pick.
+    #[arg(long, value_name = "FILE.jsonl")]
+    picks: Option<PathBuf>,
     /// With `--robot rtde-emulator`: inject a fault into the emulated controller, `KIND@S`
     /// seconds into the run: `drop` (close the connection), `malformed` (one corrupt package),
     /// `stall:MS` (stop sending for MS ms), `protective-stop:MS` (a protective stop for MS
@@ -160,6 +168,8 @@ pub struct HilSummary {
     pub bridge: Option<dynamo_launcher::robot_bridge::BridgeStats>,
     /// The RTDE controller emulator's tally (with `rtde-emulator`).
     pub emulator: Option<dynamo_rtde::emulator::EmulatorStats>,
+    /// The emulated gripper's tally (with `--gripper epick-emulator`).
+    pub gripper_emulator: Option<dynamo_epick::emulator::EmulatorStats>,
     /// Faults injected: (kind, seconds into the run).
     pub injected: Vec<(String, f64)>,
     /// The pipeline's own report.
@@ -173,12 +183,20 @@ enum Fault {
     Malformed,
     Stall(u64),
     ProtectiveStop(u64),
+    /// An external force on the tool for 200 ms (a collision), N.
+    Collision(u64),
+    /// The held object drops off the emulated gripper.
+    GripperDrop,
+    /// The emulated gripper reports this gFLT code for 1 s.
+    GripperCode(u8),
+    /// The gripper's Modbus connection drops.
+    GripperDisconnect,
 }
 
 fn parse_fault(s: &str) -> Result<(Fault, f64)> {
     let bad = || {
         BadInput(format!(
-            "--fault {s:?}: expected drop@S, malformed@S, stall:MS@S or protective-stop:MS@S"
+            "--fault {s:?}: expected drop@S, malformed@S, stall:MS@S, protective-stop:MS@S, collision:N@S, gripper-drop@S, gripper-fault:CODE@S or gripper-disconnect@S"
         ))
     };
     let (kind, at) = s.split_once('@').ok_or_else(bad)?;
@@ -192,19 +210,45 @@ fn parse_fault(s: &str) -> Result<(Fault, f64)> {
         None if kind == "malformed" => Fault::Malformed,
         Some(("stall", m)) => Fault::Stall(ms(m).ok_or_else(bad)?),
         Some(("protective-stop", m)) => Fault::ProtectiveStop(ms(m).ok_or_else(bad)?),
+        Some(("collision", n)) => Fault::Collision(
+            n.parse::<u64>()
+                .ok()
+                .filter(|n| (1..=1000).contains(n))
+                .ok_or_else(bad)?,
+        ),
+        None if kind == "gripper-drop" => Fault::GripperDrop,
+        None if kind == "gripper-disconnect" => Fault::GripperDisconnect,
+        Some(("gripper-fault", c)) => Fault::GripperCode(
+            c.parse::<u8>()
+                .ok()
+                .filter(|c| (1..=15).contains(c))
+                .ok_or_else(bad)?,
+        ),
         _ => return Err(bad().into()),
     };
     Ok((f, at))
 }
 
-/// Inject `faults` into `emu`'s switches on schedule, until `stop` (a thread of the caller's).
-fn inject(emu: &dynamo_rtde::emulator::Faults, faults: &[(Fault, f64)], stop: &AtomicBool) {
+/// Inject `faults` into the emulators' switches on schedule, until `stop` (a thread of the
+/// caller's).
+fn inject(
+    emu: &dynamo_rtde::emulator::Faults,
+    gripper: Option<&dynamo_epick::emulator::Faults>,
+    faults: &[(Fault, f64)],
+    stop: &AtomicBool,
+) {
     let t0 = std::time::Instant::now();
     let mut events: Vec<(f64, Fault, bool)> = Vec::new();
     for (f, at) in faults {
         events.push((*at, *f, true));
-        if let Fault::ProtectiveStop(ms) = f {
-            events.push((at + *ms as f64 / 1e3, *f, false));
+        let lasts_s = match f {
+            Fault::ProtectiveStop(ms) => Some(*ms as f64 / 1e3),
+            Fault::Collision(_) => Some(0.2),
+            Fault::GripperCode(_) => Some(1.0),
+            _ => None,
+        };
+        if let Some(d) = lasts_s {
+            events.push((at + d, *f, false));
         }
     }
     events.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -220,6 +264,25 @@ fn inject(emu: &dynamo_rtde::emulator::Faults, faults: &[(Fault, f64)], stop: &A
             Fault::Malformed => emu.malformed.store(true, Ordering::Relaxed),
             Fault::Stall(ms) => emu.stall_ms.store(ms, Ordering::Relaxed),
             Fault::ProtectiveStop(_) => emu.protective_stop.store(on, Ordering::Relaxed),
+            Fault::Collision(n) => emu
+                .external_force_n
+                .store(if on { n as f64 } else { 0.0 }.to_bits(), Ordering::Relaxed),
+            Fault::GripperDrop => {
+                if let Some(g) = gripper {
+                    g.drop_object.store(true, Ordering::Relaxed)
+                }
+            }
+            Fault::GripperCode(code) => {
+                if let Some(g) = gripper {
+                    g.fault_code
+                        .store(if on { code } else { 0 }, Ordering::Relaxed)
+                }
+            }
+            Fault::GripperDisconnect => {
+                if let Some(g) = gripper {
+                    g.drop_connection.store(true, Ordering::Relaxed)
+                }
+            }
         }
     }
 }
@@ -315,7 +378,13 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
         }
     };
     cfg.robot.state_from_service = true;
+    if let Some(g) = &a.gripper {
+        cfg.robot.gripper = g.clone();
+    }
     cfg.validate().context("invalid configuration")?;
+    if cfg.robot.gripper == "epick-emulator" && a.robot != "rtde-emulator" {
+        return bad_input("--gripper epick-emulator needs --robot rtde-emulator (its seal follows the emulated arm's push)");
+    }
     let stop = install_signal_flag()?;
     let transport = Transport::from_config(&cfg)?;
     let ctl_stop = Arc::new(AtomicBool::new(false));
@@ -339,11 +408,19 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
     if !faults.is_empty() && a.robot != "rtde-emulator" {
         return bad_input("--fault needs --robot rtde-emulator");
     }
+    let gripper_fault = faults.iter().any(|(f, _)| {
+        matches!(
+            f,
+            Fault::GripperDrop | Fault::GripperCode(_) | Fault::GripperDisconnect
+        )
+    });
+    if gripper_fault && cfg.robot.gripper != "epick-emulator" {
+        return bad_input("--fault gripper-*: needs --gripper epick-emulator");
+    }
     // Execution: opt-in twice (the flag for this run, the switch in the configuration), and
     // only over RTDE.
     let execute =
-        crate::commands::robot::execution_opt_in(a.execute, cfg.robot.execute, rtde.is_some())?
-            .then_some(&cfg);
+        crate::commands::robot::execution_opt_in(a.execute, cfg.robot.execute, rtde.is_some())?;
     // RTDE: the bridge (and, for rtde-emulator, the controller emulator it talks to).
     let rtde_emulator = match &rtde {
         Some(None) => Some(
@@ -355,14 +432,30 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
         ),
         _ => None,
     };
+    let gripper_emulator = match &rtde_emulator {
+        Some(emu) if cfg.robot.gripper == "epick-emulator" => {
+            let g = dynamo_epick::emulator::EpickEmulator::start(
+                "127.0.0.1:0",
+                dynamo_epick::emulator::EmulatorConfig::default(),
+                emu.cup_force(),
+            )
+            .context("starting the EPick emulator")?;
+            cfg.robot.gripper = format!("epick://{}", g.addr());
+            Some(g)
+        }
+        _ => None,
+    };
+    let execute = execute.then_some(&cfg);
+    let picks = a.picks.as_deref().filter(|_| execute.is_some());
     let bridge = match (&rtde, &rtde_emulator) {
         (Some(Some(addr)), _) => Some(dynamo_launcher::robot_bridge::RobotBridge::start(
-            &transport, addr, execute,
+            &transport, addr, execute, picks,
         )?),
         (Some(None), Some(emu)) => Some(dynamo_launcher::robot_bridge::RobotBridge::start(
             &transport,
             &emu.addr().to_string(),
             execute,
+            picks,
         )?),
         _ => None,
     };
@@ -379,7 +472,8 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
         if let Some(emu) = &rtde_emulator {
             if !faults.is_empty() {
                 let (f, s) = (&faults, &inject_stop);
-                scope.spawn(move || inject(emu.faults(), f, s));
+                let g = gripper_emulator.as_ref().map(|g| g.faults());
+                scope.spawn(move || inject(emu.faults(), g, f, s));
             }
         }
         let r = run_pipeline_for(
@@ -393,6 +487,8 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
     });
     let bridge = bridge.map(|b| b.stop());
     let emulator_stats = rtde_emulator.as_ref().map(|e| e.stats());
+    let gripper_emulator_stats = gripper_emulator.as_ref().map(|g| g.stats());
+    drop(gripper_emulator);
     drop(rtde_emulator);
     ctl_stop.store(true, Ordering::Relaxed);
     let tally = match controller {
@@ -428,6 +524,7 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
         controller: tally,
         bridge,
         emulator: emulator_stats,
+        gripper_emulator: gripper_emulator_stats,
         injected: faults
             .iter()
             .map(|(f, at)| (format!("{f:?}"), *at))
@@ -460,9 +557,11 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
         }
         if let Some(x) = summary.bridge.as_ref().and_then(|b| b.execution.as_ref()) {
             println!(
-                "execution: {} motion(s) started, {} reached the pre-grasp, aborted {:?}, refused {:?}, {} servo targets, capture to first servo target p50/p99/max {} us, max tracking error {:.4} rad",
+                "execution: {} motion(s) started, {} reached the pre-grasp, {} push(es), outcomes {:?}, aborted {:?}, refused {:?}, {} servo targets, capture to first servo target p50/p99/max {} us, max tracking error {:.4} rad",
                 x.started,
                 x.reached_pregrasp,
+                x.pushes,
+                x.outcomes,
                 x.aborted,
                 x.refused,
                 x.targets_sent,

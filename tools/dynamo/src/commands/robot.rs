@@ -87,9 +87,15 @@ pub fn rtde_address(url: &str) -> Result<String> {
 /// The RTDE emulator for the configured arm: at its home pose, its joints following servo
 /// targets with headroom over the planned speeds (twice the arm's limit; a real arm tracks
 /// servoj targets within its limits, the cap only keeps a bad target from teleporting it).
+/// A push meets the object at the pre-grasp's standoff.
 pub fn emulator_for(cfg: &dynamo_rt_config::Config) -> EmulatorConfig {
     EmulatorConfig {
         max_joint_speed_rad_s: 2.0 * cfg.robot.max_speed_rad_s().into_iter().fold(0.0, f64::max),
+        kinematics: dynamo_geometry::kinematics::UrKinematics::new(cfg.robot.dh_params()),
+        contact: dynamo_rtde::emulator::ContactModel {
+            surface_m: cfg.reach.pregrasp_distance_m,
+            ..Default::default()
+        },
         ..EmulatorConfig::holding(cfg.robot.home_pose_rad)
     }
 }

@@ -40,11 +40,22 @@ pub struct RunArgs {
     /// (docs/robot.md). Off by default.
     #[arg(long)]
     execute: bool,
+    /// With --execute: the suction gripper, `epick://HOST[:PORT]` (sets robot.gripper; the
+    /// DYNAMO-GRASP push then follows the approach).
+    #[arg(long)]
+    gripper: Option<String>,
+    /// With --execute: append each pick's outcome to this file, one JSON line per pick.
+    #[arg(long, value_name = "FILE.jsonl")]
+    picks: Option<PathBuf>,
 }
 
 /// `dynamo run`: exit 1 when a stage failed or a frame is unaccounted for.
 pub fn run(a: RunArgs) -> Result<ExitCode> {
     let mut cfg = load_config(&a.config)?;
+    if let Some(g) = &a.gripper {
+        cfg.robot.gripper = g.clone();
+        anyhow::Context::context(cfg.validate(), "--gripper")?;
+    }
     let addr = a
         .robot
         .as_deref()
@@ -68,6 +79,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
                 &transport,
                 addr,
                 execute.then_some(&cfg),
+                a.picks.as_deref().filter(|_| execute),
             )?)
         }
         None => None,
