@@ -207,3 +207,131 @@ fn ur_rtde_reads_the_emulators_stream() {
     let st = wait_exit(emu.child(), Duration::from_secs(10), "emulator");
     assert!(st.success());
 }
+
+/// Read one line from a child's stdout.
+fn first_line(child: &mut std::process::Child) -> String {
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.stdout.as_mut().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    line.trim().to_string()
+}
+
+/// PyPI pymodbus, an independent Modbus RTU implementation, as the master against the
+/// emulated EPick (`dynamo robot emulate --epick`): activation, the status, a grip with
+/// nothing under the cup, an address the gripper lacks; our client then reads the same
+/// settled registers.
+#[test]
+fn pymodbus_drives_the_emulated_epick() {
+    let deps = python_deps();
+    let mut emu = Guard::new(spawn(&[
+        "robot".into(),
+        "emulate".into(),
+        "--bind".into(),
+        "127.0.0.1:0".into(),
+        "--epick".into(),
+        "127.0.0.1:0".into(),
+    ]));
+    let mut out = std::io::BufReader::new(emu.child().stdout.take().unwrap());
+    let mut lines = Vec::new();
+    for _ in 0..2 {
+        let mut l = String::new();
+        std::io::BufRead::read_line(&mut out, &mut l).unwrap();
+        lines.push(l.trim().to_string());
+    }
+    let addr = lines[1]
+        .strip_prefix("epick listening on ")
+        .unwrap_or_else(|| panic!("{lines:?}"))
+        .to_string();
+    let port = addr.rsplit(':').next().unwrap();
+    let run = Command::new("python3")
+        .arg(repo().join("tools/python/epick_reference.py"))
+        .args(["client", port])
+        .env("PYTHONPATH", &deps)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        run.status.success(),
+        "pymodbus client: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&run.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let regs = |step: &str| -> [u16; 3] {
+        let r = rows.iter().find(|r| r["step"] == step).unwrap();
+        std::array::from_fn(|k| r["registers"][k].as_u64().unwrap() as u16)
+    };
+    let activated = dynamo_epick::EpickStatus::from_registers(&regs("activated"));
+    assert!(activated.is_operational(), "{activated:?}");
+    assert_eq!(activated.pressure_kpa, 100);
+    let gripping = dynamo_epick::EpickStatus::from_registers(&regs("gripping"));
+    assert_eq!(gripping.pressure_request_kpa, 40);
+    assert_eq!(gripping.actuator, dynamo_epick::Actuator::Gripping);
+    assert_eq!(gripping.object, dynamo_epick::ObjectDetection::Regulating);
+    let bad = rows.iter().find(|r| r["step"] == "bad_address").unwrap();
+    assert_eq!(bad["exception"], 2, "illegal data address: {bad}");
+    // Our client reads what pymodbus read once the pressure settled.
+    let mut c = dynamo_epick::EpickClient::connect(&addr, 9, Duration::from_secs(1)).unwrap();
+    let ours = c.status().unwrap();
+    assert_eq!(
+        ours,
+        dynamo_epick::EpickStatus::from_registers(&regs("settled"))
+    );
+    assert_eq!(ours.pressure_kpa, 98, "{ours:?}");
+    signal(emu.child(), libc::SIGTERM);
+    let st = wait_exit(emu.child(), Duration::from_secs(10), "emulator");
+    assert!(st.success());
+}
+
+/// Our EPick client against a gripper that pymodbus serves (RTU frames over TCP, slave 9,
+/// status echoing the action registers): the activation handshake and a grip request
+/// decoded by an independent implementation.
+#[test]
+fn our_epick_client_drives_a_pymodbus_gripper() {
+    let deps = python_deps();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut server = Guard::new(
+        Command::new("python3")
+            .arg(repo().join("tools/python/epick_reference.py"))
+            .args(["gripper", &port.to_string()])
+            .env("PYTHONPATH", &deps)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(first_line(server.child()).contains("listening"));
+    let addr = format!("127.0.0.1:{port}");
+    let t0 = std::time::Instant::now();
+    let mut c = loop {
+        match dynamo_epick::EpickClient::connect(&addr, 9, Duration::from_secs(1)) {
+            Ok(c) => break c,
+            Err(e) if t0.elapsed() < Duration::from_secs(10) => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Err(e) => panic!("{e}"),
+        }
+    };
+    let s = c.status().unwrap();
+    assert!(!s.is_operational(), "{s:?}");
+    let s = c.activate(Duration::from_secs(3)).unwrap();
+    assert!(
+        s.is_operational() && s.mode == dynamo_epick::registers::Mode::Advanced,
+        "{s:?}"
+    );
+    c.request(&dynamo_epick::EpickRequest::grip(60.0, 15.0, 2.0))
+        .unwrap();
+    let s = c.status().unwrap();
+    assert!(s.regulating, "{s:?}");
+    assert_eq!((s.pressure_request_kpa, s.pressure_kpa), (40, 40), "{s:?}");
+    signal(server.child(), libc::SIGTERM);
+    let _ = wait_exit(server.child(), Duration::from_secs(10), "pymodbus gripper");
+}

@@ -26,20 +26,16 @@ pub const UR_TOOL_SOCKET_PORT: u16 = 54321;
 #[derive(Debug, Error)]
 pub enum EpickError {
     /// No connection to `addr`.
-    #[error("EPick at {addr}: cannot connect: {source}")]
+    #[error("EPick at {addr}: cannot connect: {error}")]
     Connect {
         /// host:port.
         addr: String,
         /// The socket error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The stream failed.
-    #[error("EPick: {source}")]
-    Io {
-        /// The socket error.
-        #[from]
-        source: std::io::Error,
-    },
+    #[error("EPick: {0}")]
+    Io(std::io::Error),
     /// The stream closed.
     #[error("EPick: the connection was closed")]
     Closed,
@@ -53,7 +49,7 @@ pub enum EpickError {
     },
     /// A frame was wrong, or the gripper refused the request.
     #[error("EPick: {0}")]
-    Rtu(#[from] RtuError),
+    Rtu(RtuError),
     /// The gripper did not become operational.
     #[error("EPick: not operational {waited_ms} ms after activation (gSTA {activation_status}, fault {fault})")]
     NotOperational {
@@ -66,12 +62,24 @@ pub enum EpickError {
     },
 }
 
+impl From<std::io::Error> for EpickError {
+    fn from(e: std::io::Error) -> Self {
+        Self::Io(e)
+    }
+}
+
+impl From<RtuError> for EpickError {
+    fn from(e: RtuError) -> Self {
+        Self::Rtu(e)
+    }
+}
+
 impl EpickError {
     /// A short name for tallies.
     pub fn kind(&self) -> &'static str {
         match self {
             Self::Connect { .. } => "connect",
-            Self::Io { .. } => "io",
+            Self::Io(_) => "io",
             Self::Closed => "closed",
             Self::Timeout { .. } => "timeout",
             Self::Rtu(RtuError::Crc { .. }) => "crc",
@@ -95,9 +103,9 @@ impl EpickClient {
     /// Connect to `addr` (host:port) for the gripper at Modbus address `slave`; every
     /// exchange must complete within `timeout`.
     pub fn connect(addr: &str, slave: u8, timeout: Duration) -> Result<Self, EpickError> {
-        let connect_err = |source| EpickError::Connect {
+        let connect_err = |error| EpickError::Connect {
             addr: addr.to_string(),
-            source,
+            error,
         };
         let sock = addr
             .to_socket_addrs()

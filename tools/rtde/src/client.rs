@@ -16,20 +16,20 @@ use std::time::{Duration, Instant};
 #[derive(Debug, thiserror::Error)]
 pub enum RtdeError {
     /// The TCP connection could not be made.
-    #[error("{peer}: cannot connect: {source}")]
+    #[error("{peer}: cannot connect: {error}")]
     Connect {
         /// host:port.
         peer: String,
         /// Why.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// Reading or writing failed.
-    #[error("{peer}: {source}")]
+    #[error("{peer}: {error}")]
     Io {
         /// host:port.
         peer: String,
         /// Why.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The controller closed the connection.
     #[error("{peer}: connection closed by the controller")]
@@ -48,12 +48,12 @@ pub enum RtdeError {
         timeout_ms: u64,
     },
     /// A package that is not RTDE.
-    #[error("{peer}: malformed package: {source}")]
+    #[error("{peer}: malformed package: {error}")]
     Protocol {
         /// host:port.
         peer: String,
         /// What is wrong.
-        source: ProtocolError,
+        error: ProtocolError,
     },
     /// The controller does not speak protocol version 2.
     #[error("{peer}: RTDE protocol version {version} refused by the controller")]
@@ -128,17 +128,17 @@ impl RtdeClient {
             .to_socket_addrs()
             .map_err(|source| RtdeError::Connect {
                 peer: peer.clone(),
-                source,
+                error: source,
             })?
             .next()
             .ok_or_else(|| RtdeError::Connect {
                 peer: peer.clone(),
-                source: std::io::Error::new(ErrorKind::NotFound, "no address"),
+                error: std::io::Error::new(ErrorKind::NotFound, "no address"),
             })?;
         let stream =
             TcpStream::connect_timeout(&sock, timeout).map_err(|source| RtdeError::Connect {
                 peer: peer.clone(),
-                source,
+                error: source,
             })?;
         let _ = stream.set_nodelay(true);
         let mut c = Self {
@@ -179,7 +179,7 @@ impl RtdeClient {
     fn protocol(&self, source: ProtocolError) -> RtdeError {
         RtdeError::Protocol {
             peer: self.peer.clone(),
-            source,
+            error: source,
         }
     }
 
@@ -318,7 +318,7 @@ impl RtdeClient {
                         .decode(payload, out)
                         .map_err(|source| RtdeError::Protocol {
                             peer: self.peer.clone(),
-                            source,
+                            error: source,
                         })?;
                     self.packages += 1;
                     return Ok(());
@@ -359,7 +359,7 @@ impl RtdeClient {
             .write_all(&self.pkg)
             .map_err(|source| RtdeError::Io {
                 peer: self.peer.clone(),
-                source,
+                error: source,
             })
     }
 
@@ -417,7 +417,7 @@ impl RtdeClient {
                 .set_read_timeout(Some((deadline - now).max(Duration::from_micros(100))))
                 .map_err(|source| RtdeError::Io {
                     peer: self.peer.clone(),
-                    source,
+                    error: source,
                 })?;
             match self.stream.read(&mut self.buf[self.end..]) {
                 Ok(0) => {
@@ -433,7 +433,7 @@ impl RtdeClient {
                 Err(source) => {
                     return Err(RtdeError::Io {
                         peer: self.peer.clone(),
-                        source,
+                        error: source,
                     })
                 }
             }

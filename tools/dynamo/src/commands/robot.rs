@@ -1,6 +1,7 @@
 //! `dynamo robot`: the UR controller over RTDE. `emulate` serves an emulated controller's
 //! RTDE port (for HIL runs and for other RTDE clients); `state` reads a controller's stream
-//! (a real UR, URSim, or the emulator) and reports its rate, jitter, clock mapping and modes.
+//! (a real UR, URSim, or the emulator) and reports its rate, jitter, clock mapping and modes;
+//! `gripper` reads (and optionally tries) a Robotiq EPick over Modbus RTU.
 
 use crate::cli::{bad_input, load_config, ConfigArgs};
 use anyhow::{Context, Result};
@@ -24,6 +25,21 @@ pub enum RobotCommand {
     Emulate(EmulateArgs),
     /// Read a controller's RTDE stream: rate, jitter, clock offset and drift, modes.
     State(StateArgs),
+    /// Read a Robotiq EPick's status over Modbus RTU (activating it if it is not).
+    Gripper(GripperArgs),
+}
+
+/// `dynamo robot gripper`
+#[derive(Args)]
+pub struct GripperArgs {
+    /// `epick://HOST[:PORT]` (the UR tool socket, port 54321, by default).
+    url: String,
+    /// Also grip for this many seconds and release (moves nothing but the vacuum).
+    #[arg(long)]
+    grip_s: Option<f64>,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `dynamo robot emulate`
@@ -44,6 +60,10 @@ pub struct EmulateArgs {
     /// Controller clock rate error, ppm.
     #[arg(long, default_value_t = 0.0)]
     drift_ppm: f64,
+    /// Also serve an emulated EPick (Modbus RTU over TCP) on this address; its seal follows
+    /// the emulated arm's push force.
+    #[arg(long, value_name = "BIND")]
+    epick: Option<String>,
     #[command(flatten)]
     config: ConfigArgs,
 }
@@ -66,7 +86,57 @@ pub fn robot(cmd: RobotCommand) -> Result<ExitCode> {
     match cmd {
         RobotCommand::Emulate(a) => emulate(a),
         RobotCommand::State(a) => state(a),
+        RobotCommand::Gripper(a) => gripper(a),
     }
+}
+
+fn gripper(a: GripperArgs) -> Result<ExitCode> {
+    let addr = match dynamo_launcher::robot_bridge::gripper_address(&a.url) {
+        Ok(addr) => addr,
+        Err(e) => return bad_input(e.to_string()),
+    };
+    let mut c = dynamo_epick::EpickClient::connect(
+        &addr,
+        dynamo_epick::registers::SLAVE,
+        Duration::from_millis(500),
+    )?;
+    let mut status = c.status()?;
+    let mut steps = vec![("read", status)];
+    if !status.is_operational() {
+        status = c.activate(Duration::from_secs(3))?;
+        steps.push(("activated", status));
+    }
+    if let Some(secs) = a.grip_s {
+        if !(secs.is_finite() && secs > 0.0 && secs <= 25.0) {
+            return bad_input(format!("--grip-s {secs}: must be in (0, 25] s"));
+        }
+        c.request(&dynamo_epick::EpickRequest::grip(60.0, 15.0, secs))?;
+        std::thread::sleep(Duration::from_secs_f64(secs));
+        steps.push(("gripping", c.status()?));
+        c.request(&dynamo_epick::EpickRequest::release())?;
+        std::thread::sleep(Duration::from_millis(300));
+        steps.push(("released", c.status()?));
+    }
+    if a.json {
+        let v: Vec<_> = steps
+            .iter()
+            .map(|(k, s)| json!({"step": k, "status": s, "fault": s.fault.name()}))
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        for (k, s) in &steps {
+            println!(
+                "{k}: operational {}, object {:?}, actuator {:?}, fault {}, pressure {} kPa (request {})",
+                s.is_operational(),
+                s.object,
+                s.actuator,
+                s.fault.name(),
+                s.pressure_kpa,
+                s.pressure_request_kpa
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// host:port of an `rtde://` URL.
@@ -131,6 +201,19 @@ fn emulate(a: EmulateArgs) -> Result<ExitCode> {
     let emu = RtdeEmulator::start(&a.bind, emu_cfg)
         .with_context(|| format!("listening on {}", a.bind))?;
     println!("listening on {}", emu.addr());
+    let epick = match &a.epick {
+        Some(bind) => {
+            let g = dynamo_epick::emulator::EpickEmulator::start(
+                bind,
+                dynamo_epick::emulator::EmulatorConfig::default(),
+                emu.cup_force(),
+            )
+            .with_context(|| format!("--epick {bind}"))?;
+            println!("epick listening on {}", g.addr());
+            Some(g)
+        }
+        None => None,
+    };
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -139,6 +222,13 @@ fn emulate(a: EmulateArgs) -> Result<ExitCode> {
         "emulator: {} connection(s), {} packages sent, {} input packages",
         s.connections, s.packages_sent, s.inputs_received
     );
+    if let Some(g) = epick {
+        let s = g.stats();
+        eprintln!(
+            "epick emulator: {} connection(s), {} requests answered, {} bad frames",
+            s.connections, s.answered, s.bad_frames
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 
