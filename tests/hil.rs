@@ -450,3 +450,115 @@ fn robot_state_reads_an_emulator_process() {
     signal(emu.child(), libc::SIGTERM);
     assert!(wait_exit(emu.child(), std::time::Duration::from_secs(10), "emulator").success());
 }
+
+/// The deployment path end to end, over the real protocols: `dynamo run` executing against
+/// a separate controller-and-gripper emulator process (RTDE on one port, the EPick's Modbus
+/// RTU on another), recording the run and logging each pick; then `dynamo robot dataset`
+/// joins picks and recorded frames by sequence number into a `dynamo sim gen` dataset with
+/// one labelled cell per pick.
+#[test]
+fn executed_picks_become_a_labelled_dataset() {
+    let mut emu = Guard::new(spawn(&[
+        "robot".into(),
+        "emulate".into(),
+        "--bind".into(),
+        "127.0.0.1:0".into(),
+        "--epick".into(),
+        "127.0.0.1:0".into(),
+    ]));
+    let mut out = std::io::BufReader::new(emu.child().stdout.take().unwrap());
+    let mut lines = Vec::new();
+    for _ in 0..2 {
+        let mut l = String::new();
+        std::io::BufRead::read_line(&mut out, &mut l).unwrap();
+        lines.push(l.trim().to_string());
+    }
+    let arm = lines[0].strip_prefix("listening on ").unwrap().to_string();
+    let epick = lines[1]
+        .strip_prefix("epick listening on ")
+        .unwrap()
+        .to_string();
+    let dir = TempDir::new("hil", "dataset");
+    let (picks, mcap) = (dir.join("picks.jsonl"), dir.join("run.mcap"));
+    let iso = Isolation::new("dataset");
+    let run = dynamo()
+        .args(["run", "--frames", "150"])
+        .args(iso.args())
+        .args(quick_scene_args())
+        .args(["--robot", &format!("rtde://{arm}"), "--execute"])
+        .args(["--set", "robot.execute=true"])
+        .args(["--gripper", &format!("epick://{epick}")])
+        .arg("--picks")
+        .arg(&picks)
+        .arg("--record")
+        .arg(&mcap)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    iso.assert_clean();
+    signal(emu.child(), libc::SIGTERM);
+    assert!(wait_exit(emu.child(), std::time::Duration::from_secs(10), "emulator").success());
+    let logged: Vec<serde_json::Value> = std::fs::read_to_string(&picks)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(logged.iter().any(|p| p["outcome"] == "held"), "{logged:?}");
+    let ds = dir.join("ds");
+    let made = dynamo()
+        .args(["robot", "dataset", "--picks"])
+        .arg(&picks)
+        .arg("--recording")
+        .arg(&mcap)
+        .arg("--out")
+        .arg(&ds)
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["format"], "dynamo-sim-dataset/2");
+    let entries = m["entries"].as_array().unwrap();
+    let held = logged
+        .iter()
+        .filter(|p| p["outcome"] == "held" && p["abort"].is_null());
+    assert_eq!(entries.len(), held.count(), "{m}");
+    for e in entries {
+        let seq = e["decision_sequence"].as_u64().unwrap();
+        let pick = logged
+            .iter()
+            .find(|p| p["decision_sequence"] == seq)
+            .unwrap();
+        let label = dynamo_io::npy::read_npy_f32(&ds.join(e["label"].as_str().unwrap())).unwrap();
+        let labelled: Vec<(usize, f32)> = label
+            .1
+            .iter()
+            .copied()
+            .enumerate()
+            .filter(|(_, v)| *v != -100.0)
+            .collect();
+        assert_eq!(labelled.len(), 1, "one cell per pick");
+        let (cell, score) = labelled[0];
+        let want_cell = (pick["cell"][0].as_f64().unwrap().round() as usize) * 256
+            + pick["cell"][1].as_f64().unwrap().round() as usize;
+        assert_eq!(cell, want_cell);
+        let moved = pick["moved_m"].as_f64().unwrap();
+        assert!(
+            (score as f64 - (1.0 - moved)).abs() < 1e-6,
+            "{score} vs {moved}"
+        );
+        let input = dynamo_io::npy::read_npy_f32(&ds.join(e["input"].as_str().unwrap())).unwrap();
+        assert_eq!(input.0, vec![4, 256, 256]);
+        // The crop found the target again: its mask channel is not empty.
+        let target_cells = input.1[3 * 65536..].iter().filter(|m| **m == 1.0).count();
+        assert!(target_cells > 100, "{target_cells} target cells");
+    }
+}

@@ -8,6 +8,7 @@ pub mod frames;
 pub mod hil;
 pub mod kinematics;
 pub mod model;
+pub mod pick_dataset;
 pub mod report;
 pub mod robot;
 pub mod run;

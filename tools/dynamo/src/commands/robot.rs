@@ -27,6 +27,9 @@ pub enum RobotCommand {
     State(StateArgs),
     /// Read a Robotiq EPick's status over Modbus RTU (activating it if it is not).
     Gripper(GripperArgs),
+    /// Turn a run's picks log and MCAP recording into a labelled dataset in the
+    /// `dynamo sim gen` format (real picks for tools/train).
+    Dataset(crate::commands::pick_dataset::DatasetArgs),
 }
 
 /// `dynamo robot gripper`
@@ -87,6 +90,7 @@ pub fn robot(cmd: RobotCommand) -> Result<ExitCode> {
         RobotCommand::Emulate(a) => emulate(a),
         RobotCommand::State(a) => state(a),
         RobotCommand::Gripper(a) => gripper(a),
+        RobotCommand::Dataset(a) => crate::commands::pick_dataset::dataset(a),
     }
 }
 
