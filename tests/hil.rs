@@ -482,7 +482,7 @@ fn executed_picks_become_a_labelled_dataset() {
     let (picks, mcap) = (dir.join("picks.jsonl"), dir.join("run.mcap"));
     let iso = Isolation::new("dataset");
     let run = dynamo()
-        .args(["run", "--frames", "150"])
+        .args(["run", "--frames", "240"])
         .args(iso.args())
         .args(quick_scene_args())
         .args(["--robot", &format!("rtde://{arm}"), "--execute"])

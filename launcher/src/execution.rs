@@ -17,9 +17,10 @@
 //!    once it stands still (slower than `still_speed_m_s` along v) the force ramps at
 //!    `ramp_n_per_s` up to `max_force_n` until the gripper reports the object held (gOBJ 1
 //!    or 2): the seal.
-//! 3. **Retract**: a fresh plan from where the arm stands back to the pre-grasp and the
-//!    entry, out of the bin with the object; there the vacuum is released (placing the
-//!    object is the application's) and the pick's outcome recorded.
+//! 3. **Retract**: from where the arm stands straight back along -v to the pre-grasp (the
+//!    way the cup came in), then the planned leg to the entry, out of the bin with the
+//!    object; there the vacuum is released (placing the object is the application's) and
+//!    the pick's outcome recorded.
 //!
 //! Every phase aborts, and the arm command goes off (the servo program leaves force mode and
 //! stops), on a protective or other stop, on a lost controller, on a tracking error above
@@ -137,6 +138,9 @@ pub enum Abort {
     },
     /// No fresh gripper status.
     GripperStale,
+    /// The retract could not be planned (inverse kinematics off the limits or jumping): the
+    /// arm stays where it is, the object on the cup.
+    RetractFailed,
     /// The RTDE connection failed.
     ConnectionLost,
     /// The bridge was stopped (end of the run).
@@ -156,6 +160,7 @@ impl Abort {
             Self::NoSeal => "no_seal",
             Self::GripperFault { .. } => "gripper_fault",
             Self::GripperStale => "gripper_stale",
+            Self::RetractFailed => "retract_failed",
             Self::ConnectionLost => "connection_lost",
             Self::Shutdown => "shutdown",
         }
@@ -292,6 +297,7 @@ pub struct Executor {
     has_gripper: bool,
     q_min: [f64; 6],
     q_max: [f64; 6],
+    max_speed_rad_s: [f64; 6],
     max_tracking_error_rad: f64,
     samples: Vec<[f64; 6]>,
     next: usize,
@@ -301,6 +307,9 @@ pub struct Executor {
     pick: PickOutcome,
     latencies_us: Vec<f64>,
     gripper_request: Option<EpickRequest>,
+    /// The gripper's latest reading (an abort without one, on a lost controller, must still
+    /// know whether an object is held).
+    last_gripper: GripperReading,
     /// The outcomes so far (the first [`OUTCOMES_KEPT`]).
     pub outcomes: Vec<PickOutcome>,
     /// Picks finished (outcomes recorded, kept or not).
@@ -321,6 +330,7 @@ impl Executor {
             has_gripper: !cfg.robot.gripper.is_empty(),
             q_min: lo,
             q_max: hi,
+            max_speed_rad_s: cfg.robot.max_speed_rad_s(),
             max_tracking_error_rad: cfg.robot.max_tracking_error_rad,
             samples: Vec::with_capacity(1 << 14),
             next: 0,
@@ -330,6 +340,7 @@ impl Executor {
             pick: PickOutcome::default(),
             latencies_us: Vec::with_capacity(1 << 12),
             gripper_request: None,
+            last_gripper: None,
             outcomes: Vec::with_capacity(OUTCOMES_KEPT),
             picks_finished: 0,
             stats: ExecutionStats::default(),
@@ -446,6 +457,9 @@ impl Executor {
         now_ns: u64,
         gripper: GripperReading,
     ) -> Result<Servo, Abort> {
+        if gripper.is_some() {
+            self.last_gripper = gripper;
+        }
         if self.phase == Phase::Idle {
             return Ok(Servo::Off);
         }
@@ -635,29 +649,9 @@ impl Executor {
             if self.pick.moved_m.is_none() {
                 self.pick.moved_m = self.pick.contact_travel_m.map(|c| travel_m - c);
             }
-            let state = ArmState {
-                q: now.actual_q,
-                dq: now.actual_qd,
-                ddq: [0.0; 6],
-            };
-            let (pregrasp, entry) = (
-                self.decision.pregrasp_joints_rad,
-                self.decision.entry_joints_rad,
-            );
-            self.samples.clear();
-            self.next = 0;
-            let planned = self
-                .append_leg(&state, &pregrasp)
-                .and_then(|()| self.append_leg(&ArmState::at_rest(pregrasp), &entry));
-            if planned.is_err() {
+            if self.plan_retract(&now.actual_q).is_err() {
                 // The arm stays where it is, the object on the cup: a person takes over.
-                return Err(self.abort(
-                    Abort::Stopped {
-                        safety_status: now.safety_status,
-                        robot_mode: now.robot_mode,
-                    },
-                    gripper,
-                ));
+                return Err(self.abort(Abort::RetractFailed, gripper));
             }
             self.phase = Phase::Retract;
             return self.servo_step(now, 0, gripper);
@@ -698,6 +692,54 @@ impl Executor {
         Ok(self.push_command(&p))
     }
 
+    /// The retract's samples: from the flange at `from_q` back along the push's line to the
+    /// pre-grasp (the way the cup came in, free by construction; a joint-space move from
+    /// inside the bin could sweep the tool into a wall), minimum-jerk timed to at most
+    /// `retract_speed_m_s`, each sample the inverse kinematics nearest the previous one; then
+    /// the planner's leg from the pre-grasp to the entry. Fails when a sample leaves the joint
+    /// limits, a joint would jump (faster than twice its limit), or the line does not end on
+    /// the decision's pre-grasp joints.
+    fn plan_retract(&mut self, from_q: &[f64; 6]) -> Result<(), ()> {
+        let pregrasp = self.decision.pregrasp_joints_rad;
+        let start = self.kinematics.fk(from_q);
+        let end = self.kinematics.fk(&pregrasp);
+        let distance_m = (end.translation.vector - start.translation.vector).norm();
+        let duration_s = (1.875 * distance_m / self.push.retract_speed_m_s).max(0.1);
+        let n = (duration_s / CYCLE_S).ceil() as usize;
+        self.samples.clear();
+        self.next = 0;
+        let mut q = *from_q;
+        for i in 1..=n {
+            let tau = i as f64 / n as f64;
+            let s = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau));
+            let pose = nalgebra::Isometry3::from_parts(
+                start
+                    .translation
+                    .vector
+                    .lerp(&end.translation.vector, s)
+                    .into(),
+                start.rotation.slerp(&end.rotation, s),
+            );
+            let next = self
+                .kinematics
+                .ik_nearest(&pose, &q, &self.q_min, &self.q_max)
+                .ok_or(())?;
+            let jump =
+                (0..6).any(|k| (next[k] - q[k]).abs() > 2.0 * self.max_speed_rad_s[k] * CYCLE_S);
+            if jump {
+                return Err(());
+            }
+            q = next;
+            self.samples.push(q);
+        }
+        if (0..6).any(|k| (q[k] - pregrasp[k]).abs() > 1e-3) {
+            return Err(());
+        }
+        let entry = self.decision.entry_joints_rad;
+        self.append_leg(&ArmState::at_rest(pregrasp), &entry)
+            .map_err(|_| ())
+    }
+
     /// The connection to the controller ended: failed, or closed at shutdown.
     pub fn connection_ended(&mut self, failed: bool) {
         if self.is_moving() {
@@ -714,7 +756,10 @@ impl Executor {
 
     fn abort(&mut self, a: Abort, gripper: GripperReading) -> Abort {
         bump(&mut self.stats.aborted, a.name());
-        let holding = gripper.is_some_and(|(s, _)| s.object.holds());
+        // Without a fresh reading, the last one: holding or not, never guessed as "not".
+        let holding = gripper
+            .or(self.last_gripper)
+            .is_some_and(|(s, _)| s.object.holds());
         if self.pick.outcome == "held" && holding {
             // Out of the bin or not, the object stays on the cup: no release on a fault.
         } else {
@@ -1032,6 +1077,24 @@ mod tests {
             ),
             Err(Refusal::GripperNotReady)
         );
+    }
+
+    #[test]
+    fn a_lost_controller_while_holding_keeps_the_vacuum() {
+        let cfg = with_gripper();
+        let mut x = Executor::new(&cfg);
+        let (q, _) = to_the_push(&mut x, &cfg, &pushed(&cfg));
+        x.take_gripper_request();
+        let held = epick(ObjectDetection::DetectedAtMaxVacuum, 40);
+        assert!(matches!(
+            x.step(&pressing(q, 9.0, 0.002), 0, held),
+            Ok(Servo::Target(_))
+        ));
+        // The RTDE connection fails mid-retract: no gripper reading comes with it.
+        x.connection_ended(true);
+        assert_eq!(x.take_gripper_request(), None, "never dropped");
+        assert_eq!(x.last_outcome().outcome, "held");
+        assert_eq!(x.last_outcome().abort.as_deref(), Some("connection_lost"));
     }
 
     #[test]

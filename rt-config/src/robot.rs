@@ -182,6 +182,9 @@ pub struct PushConfig {
     pub hold_vacuum_kpa: f64,
     /// A gripper status older than this is a gripper fault, ms.
     pub max_gripper_age_ms: f64,
+    /// After the seal, the cup backs out along -v to the pre-grasp (the way it came) at
+    /// most this fast, m/s.
+    pub retract_speed_m_s: f64,
 }
 
 impl Default for PushConfig {
@@ -198,6 +201,7 @@ impl Default for PushConfig {
             vacuum_kpa: 60.0,
             hold_vacuum_kpa: 15.0,
             max_gripper_age_ms: 100.0,
+            retract_speed_m_s: 0.1,
         }
     }
 }
@@ -230,7 +234,8 @@ impl PushConfig {
             0.0,
             self.vacuum_kpa,
         )?;
-        range("max_gripper_age_ms", self.max_gripper_age_ms, 0.0, 5000.0)
+        range("max_gripper_age_ms", self.max_gripper_age_ms, 0.0, 5000.0)?;
+        range("retract_speed_m_s", self.retract_speed_m_s, 0.0, 0.25)
     }
 }
 

@@ -147,6 +147,26 @@ impl UrKinematics {
         matrix_to_isometry(&self.fk_matrix(q))
     }
 
+    /// The IK solution for a flange pose nearest `reference` (summed joint distance), each
+    /// joint taken in its representation within `min..=max` closest to the reference: the
+    /// arm's own branch, for a path followed in small steps. `None` if no solution lies
+    /// within the limits.
+    pub fn ik_nearest(
+        &self,
+        pose: &Isometry3<f64>,
+        reference: &Joints,
+        min: &Joints,
+        max: &Joints,
+    ) -> Option<Joints> {
+        let sols = self.ik(pose, reference[5]).ok()?;
+        let distance =
+            |q: &Joints| -> f64 { q.iter().zip(reference).map(|(a, b)| (a - b).abs()).sum() };
+        sols.as_slice()
+            .iter()
+            .filter_map(|s| closest_within_limits(s, reference, min, max))
+            .min_by(|a, b| distance(a).total_cmp(&distance(b)))
+    }
+
     /// All IK solutions for a flange pose (base frame), each in (-pi, pi].
     /// `q6_hint` fills the free wrist-3 angle at the wrist singularity.
     pub fn ik(&self, pose: &Isometry3<f64>, q6_hint: f64) -> Result<IkSolutions, IkFailure> {

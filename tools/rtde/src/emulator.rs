@@ -27,6 +27,7 @@ use crate::protocol::{
 use crate::variables::{input_type, output_type, robot_mode, safety_status};
 use dynamo_geometry::kinematics::UrKinematics;
 use nalgebra::{Translation3, Vector3};
+use std::f64::consts::PI;
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
@@ -548,10 +549,11 @@ impl<'a> Session<'a> {
             arm.qd = [0.0; 6];
             arm.target_q = arm.q;
         }
-        // The contact a push made lasts until the arm has backed out of it.
+        // The contact a push made lasts until the arm has backed out to where it began (the
+        // object then counts as taken: the next push meets a fresh one).
         let flange = self.cfg.kinematics.fk(&arm.q).translation.vector;
         arm.force_n = match arm.push.as_mut() {
-            Some(p) if (flange - p.start_m).dot(&p.direction) >= 0.0 => {
+            Some(p) if pushing || (flange - p.start_m).dot(&p.direction) > 1e-3 => {
                 p.force(&self.cfg.contact, &flange)
             }
             _ => {
@@ -609,22 +611,9 @@ impl<'a> Session<'a> {
         let speed = (ADMITTANCE_M_S_PER_N * (wanted_n - arm.force_n)).clamp(-limit, limit);
         let moved = Translation3::from(direction * speed * CYCLE_S) * pose;
         let previous = arm.q;
-        // The IK solution nearest the current joints (each joint unwrapped next to it): the
-        // arm's branch, never a jump to another.
-        let near = |s: &[f64; 6]| -> [f64; 6] {
-            std::array::from_fn(|k| {
-                previous[k] + dynamo_geometry::kinematics::wrap_pi(s[k] - previous[k])
-            })
-        };
-        let distance =
-            |q: &[f64; 6]| -> f64 { q.iter().zip(&previous).map(|(a, b)| (a - b).abs()).sum() };
-        let best = kin.ik(&moved, arm.q[5]).ok().and_then(|sols| {
-            sols.as_slice()
-                .iter()
-                .map(near)
-                .min_by(|a, b| distance(a).total_cmp(&distance(b)))
-        });
-        if let Some(q) = best {
+        // The IK solution nearest the current joints: the arm's branch, never a jump.
+        let (lo, hi) = ([-4.0 * PI; 6], [4.0 * PI; 6]);
+        if let Some(q) = kin.ik_nearest(&moved, &previous, &lo, &hi) {
             arm.q = q;
         }
         arm.qd = std::array::from_fn(|k| (arm.q[k] - previous[k]) / CYCLE_S);
