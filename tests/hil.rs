@@ -11,6 +11,31 @@ fn hil(extra: &[&str]) -> (bool, serde_json::Value) {
     hil_for("3", extra)
 }
 
+/// Executing on the RTDE emulator (both opt-ins), with a deadline generous enough for the
+/// debug build on a loaded machine.
+const EXECUTING: [&str; 7] = [
+    "--robot",
+    "rtde-emulator",
+    "--execute",
+    "--set",
+    "robot.execute=true",
+    "--set",
+    "pipeline.end_to_end_budget_us=500000",
+];
+
+/// [`EXECUTING`] with more arguments.
+fn executing(extra: &[&str]) -> Vec<String> {
+    EXECUTING
+        .iter()
+        .chain(extra)
+        .map(|s| s.to_string())
+        .collect()
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
 fn hil_for(seconds: &str, extra: &[&str]) -> (bool, serde_json::Value) {
     let iso = Isolation::new("hil");
     let mut args: Vec<String> = ["hil", "--duration", seconds, "--json"]
@@ -194,15 +219,7 @@ fn hil_without_a_controller_decides_robot_state_stale() {
 /// the emulated arm follows, every 2 ms sample within the joint limits.
 #[test]
 fn hil_executes_decisions_to_the_pregrasp_within_the_joint_limits() {
-    let (ok, v) = hil(&[
-        "--robot",
-        "rtde-emulator",
-        "--execute",
-        "--set",
-        "robot.execute=true",
-        "--set",
-        "pipeline.end_to_end_budget_us=500000",
-    ]);
+    let (ok, v) = hil(&EXECUTING);
     assert!(ok, "{v}");
     let x = &v["bridge"]["execution"];
     assert!(x["reached_pregrasp"].as_u64().unwrap() >= 1, "{x}");
@@ -231,22 +248,13 @@ fn hil_executes_decisions_to_the_pregrasp_within_the_joint_limits() {
 fn hil_pushes_until_the_seal_and_logs_each_picks_outcome() {
     let dir = TempDir::new("hil", "push");
     let picks = dir.join("picks.jsonl");
-    let (ok, v) = hil_for(
-        "7",
-        &[
-            "--robot",
-            "rtde-emulator",
-            "--execute",
-            "--set",
-            "robot.execute=true",
-            "--gripper",
-            "epick-emulator",
-            "--picks",
-            picks.to_str().unwrap(),
-            "--set",
-            "pipeline.end_to_end_budget_us=500000",
-        ],
-    );
+    let args = executing(&[
+        "--gripper",
+        "epick-emulator",
+        "--picks",
+        picks.to_str().unwrap(),
+    ]);
+    let (ok, v) = hil_for("7", &strs(&args));
     assert!(ok, "{v}");
     let x = &v["bridge"]["execution"];
     assert!(x["pushes"].as_u64().unwrap() >= 1, "{x}");
@@ -300,22 +308,13 @@ fn hil_pushes_until_the_seal_and_logs_each_picks_outcome() {
 /// picks resume.
 #[test]
 fn a_gripper_fault_is_a_named_abort_and_picks_resume() {
-    let (_, v) = hil_for(
-        "7",
-        &[
-            "--robot",
-            "rtde-emulator",
-            "--execute",
-            "--set",
-            "robot.execute=true",
-            "--gripper",
-            "epick-emulator",
-            "--fault",
-            "gripper-fault:8@0.8",
-            "--set",
-            "pipeline.end_to_end_budget_us=500000",
-        ],
-    );
+    let args = executing(&[
+        "--gripper",
+        "epick-emulator",
+        "--fault",
+        "gripper-fault:8@0.8",
+    ]);
+    let (_, v) = hil_for("7", &strs(&args));
     let x = &v["bridge"]["execution"];
     let named = x["aborted"].to_string().contains("gripper_fault")
         || x["refused"].to_string().contains("gripper_not_ready");
@@ -361,19 +360,8 @@ fn execution_needs_the_flag_and_the_switch() {
 /// reconnected; the pipeline keeps deciding every frame and execution resumes.
 #[test]
 fn controller_faults_end_in_named_statuses_and_the_run_recovers() {
-    let (_, v) = hil(&[
-        "--robot",
-        "rtde-emulator",
-        "--execute",
-        "--set",
-        "robot.execute=true",
-        "--set",
-        "pipeline.end_to_end_budget_us=500000",
-        "--fault",
-        "protective-stop:300@1",
-        "--fault",
-        "drop@2",
-    ]);
+    let args = executing(&["--fault", "protective-stop:300@1", "--fault", "drop@2"]);
+    let (_, v) = hil(&strs(&args));
     let d = &v["run"]["decisions"];
     assert!(d["robot_not_ready"].as_u64().unwrap_or(0) > 0, "{d}");
     assert!(d["robot_state_stale"].as_u64().unwrap_or(0) > 0, "{d}");
@@ -458,26 +446,7 @@ fn robot_state_reads_an_emulator_process() {
 /// one labelled cell per pick.
 #[test]
 fn executed_picks_become_a_labelled_dataset() {
-    let mut emu = Guard::new(spawn(&[
-        "robot".into(),
-        "emulate".into(),
-        "--bind".into(),
-        "127.0.0.1:0".into(),
-        "--epick".into(),
-        "127.0.0.1:0".into(),
-    ]));
-    let mut out = std::io::BufReader::new(emu.child().stdout.take().unwrap());
-    let mut lines = Vec::new();
-    for _ in 0..2 {
-        let mut l = String::new();
-        std::io::BufRead::read_line(&mut out, &mut l).unwrap();
-        lines.push(l.trim().to_string());
-    }
-    let arm = lines[0].strip_prefix("listening on ").unwrap().to_string();
-    let epick = lines[1]
-        .strip_prefix("epick listening on ")
-        .unwrap()
-        .to_string();
+    let (mut emu, arm, epick) = spawn_emulators();
     let dir = TempDir::new("hil", "dataset");
     let (picks, mcap) = (dir.join("picks.jsonl"), dir.join("run.mcap"));
     let iso = Isolation::new("dataset");

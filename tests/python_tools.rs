@@ -226,25 +226,7 @@ fn first_line(child: &mut std::process::Child) -> String {
 #[test]
 fn pymodbus_drives_the_emulated_epick() {
     let deps = python_deps();
-    let mut emu = Guard::new(spawn(&[
-        "robot".into(),
-        "emulate".into(),
-        "--bind".into(),
-        "127.0.0.1:0".into(),
-        "--epick".into(),
-        "127.0.0.1:0".into(),
-    ]));
-    let mut out = std::io::BufReader::new(emu.child().stdout.take().unwrap());
-    let mut lines = Vec::new();
-    for _ in 0..2 {
-        let mut l = String::new();
-        std::io::BufRead::read_line(&mut out, &mut l).unwrap();
-        lines.push(l.trim().to_string());
-    }
-    let addr = lines[1]
-        .strip_prefix("epick listening on ")
-        .unwrap_or_else(|| panic!("{lines:?}"))
-        .to_string();
+    let (mut emu, _, addr) = spawn_emulators();
     let port = addr.rsplit(':').next().unwrap();
     let run = Command::new("python3")
         .arg(repo().join("tools/python/epick_reference.py"))

@@ -969,6 +969,19 @@ mod tests {
         s
     }
 
+    /// Through the approach and the push to the seal: the retract has begun. The arm's
+    /// joints and the gripper's reading (holding).
+    fn retracting_with_the_object(x: &mut Executor, cfg: &Config) -> ([f64; 6], GripperReading) {
+        let (q, _) = to_the_push(x, cfg, &pushed(cfg));
+        x.take_gripper_request();
+        let held = epick(ObjectDetection::DetectedAtMaxVacuum, 40);
+        assert!(matches!(
+            x.step(&pressing(q, 9.0, 0.002), 0, held),
+            Ok(Servo::Target(_))
+        ));
+        (q, held)
+    }
+
     fn pushed(cfg: &Config) -> GraspDecision {
         let mut d = grasp(cfg, 0.05);
         d.tcp_orientation_wxyz = [1.0, 0.0, 0.0, 0.0];
@@ -1048,13 +1061,7 @@ mod tests {
     fn a_stop_while_holding_keeps_the_vacuum_and_the_next_pick_waits() {
         let cfg = with_gripper();
         let mut x = Executor::new(&cfg);
-        let (q, _) = to_the_push(&mut x, &cfg, &pushed(&cfg));
-        x.take_gripper_request();
-        let held = epick(ObjectDetection::DetectedAtMaxVacuum, 40);
-        assert!(matches!(
-            x.step(&pressing(q, 9.0, 0.002), 0, held),
-            Ok(Servo::Target(_))
-        ));
+        let (q, held) = retracting_with_the_object(&mut x, &cfg);
         let mut s = running(q);
         s.safety_status = 3;
         assert!(matches!(x.step(&s, 0, held), Err(Abort::Stopped { .. })));
@@ -1083,13 +1090,7 @@ mod tests {
     fn a_lost_controller_while_holding_keeps_the_vacuum() {
         let cfg = with_gripper();
         let mut x = Executor::new(&cfg);
-        let (q, _) = to_the_push(&mut x, &cfg, &pushed(&cfg));
-        x.take_gripper_request();
-        let held = epick(ObjectDetection::DetectedAtMaxVacuum, 40);
-        assert!(matches!(
-            x.step(&pressing(q, 9.0, 0.002), 0, held),
-            Ok(Servo::Target(_))
-        ));
+        let _ = retracting_with_the_object(&mut x, &cfg);
         // The RTDE connection fails mid-retract: no gripper reading comes with it.
         x.connection_ended(true);
         assert_eq!(x.take_gripper_request(), None, "never dropped");

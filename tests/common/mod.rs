@@ -343,3 +343,28 @@ pub fn run_logged(
     iso.assert_clean();
     (report, decisions)
 }
+
+/// `dynamo robot emulate --epick` on ephemeral ports (an RTDE controller and an EPick): the
+/// process, the controller's address and the gripper's.
+pub fn spawn_emulators() -> (Guard, String, String) {
+    let mut emu = Guard::new(spawn(&[
+        "robot".into(),
+        "emulate".into(),
+        "--bind".into(),
+        "127.0.0.1:0".into(),
+        "--epick".into(),
+        "127.0.0.1:0".into(),
+    ]));
+    let mut out = std::io::BufReader::new(emu.child().stdout.take().unwrap());
+    let mut line = |prefix: &str| {
+        let mut l = String::new();
+        std::io::BufRead::read_line(&mut out, &mut l).unwrap();
+        l.trim()
+            .strip_prefix(prefix)
+            .unwrap_or_else(|| panic!("emulator said {l:?}"))
+            .to_string()
+    };
+    let arm = line("listening on ");
+    let epick = line("epick listening on ");
+    (emu, arm, epick)
+}
