@@ -269,6 +269,7 @@ fn hil_pushes_until_the_seal_and_logs_each_picks_outcome() {
         v["bridge"]["picks_logged"].as_u64().unwrap(),
         "{x}"
     );
+    assert_eq!(v["bridge"]["picks_lost"], 0);
     let held: Vec<_> = lines.iter().filter(|p| p["outcome"] == "held").collect();
     assert!(!held.is_empty(), "{lines:?}");
     let cfg = dynamo_rt_config::Config::default();
@@ -342,6 +343,10 @@ fn execution_needs_the_flag_and_the_switch() {
         (
             vec!["--execute", "--set", "robot.execute=true"],
             "needs --robot rtde://",
+        ),
+        (
+            vec!["--robot", "rtde-emulator", "--picks", "/tmp/never.jsonl"],
+            "--picks: records executed picks; it needs --execute",
         ),
     ] {
         let out = dynamo()

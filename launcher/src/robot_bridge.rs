@@ -71,6 +71,8 @@ pub struct BridgeStats {
     pub gripper: Option<LinkStats>,
     /// Picks finished (each one JSON line in the picks log, when one is written).
     pub picks_logged: u64,
+    /// Pick outcomes the picks log lost: its queue full (64 behind) or a failed write.
+    pub picks_lost: u64,
 }
 
 impl BridgeStats {
@@ -160,6 +162,7 @@ impl RobotBridge {
                             gripper: gripper.as_ref(),
                             picks: picks.as_ref(),
                             logged: 0,
+                            lost: 0,
                         };
                         bridge_loop(&addr, &mut publisher, &mut exec, &mut io, &s, &st);
                         let mut stats = lock(&st);
@@ -167,12 +170,13 @@ impl RobotBridge {
                             stats.execution = Some(e.summary());
                         }
                         stats.picks_logged = io.logged;
+                        let lost = io.lost;
                         drop(stats);
                         let link = gripper.map(EpickLink::stop);
-                        lock(&st).gripper = link;
-                        if let Some(p) = picks {
-                            p.close();
-                        }
+                        let write_failures = picks.map_or(0, PicksLog::close);
+                        let mut stats = lock(&st);
+                        stats.gripper = link;
+                        stats.picks_lost = lost + write_failures;
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -242,6 +246,8 @@ struct ExecutionIo<'a> {
     gripper: Option<&'a EpickLink>,
     picks: Option<&'a PicksLog>,
     logged: u64,
+    /// Outcomes the log's full queue refused.
+    lost: u64,
 }
 
 /// `epick://HOST[:PORT]` -> `HOST:PORT` (the UR tool socket's port by default).
@@ -260,10 +266,11 @@ pub fn gripper_address(url: &str) -> anyhow::Result<String> {
 }
 
 /// The picks log: a writer thread appending one JSON line per finished pick, so the 500 Hz
-/// loop never waits on the disk; a full queue (64 picks behind) drops and counts.
+/// loop never waits on the disk; a full queue (64 picks behind) or a failed write is counted
+/// (`picks_lost`), never silent.
 struct PicksLog {
     tx: crossbeam_channel::Sender<PickOutcome>,
-    thread: std::thread::JoinHandle<()>,
+    thread: std::thread::JoinHandle<u64>,
 }
 
 impl PicksLog {
@@ -276,19 +283,23 @@ impl PicksLog {
             .name("dynamo-picks-log".into())
             .spawn(move || {
                 let mut w = std::io::BufWriter::new(file);
+                let mut failures = 0u64;
                 for pick in rx {
-                    if let Ok(line) = serde_json::to_string(&pick) {
-                        let _ = writeln!(w, "{line}");
-                        let _ = w.flush();
-                    }
+                    let written = serde_json::to_string(&pick)
+                        .map_err(std::io::Error::other)
+                        .and_then(|line| writeln!(w, "{line}"))
+                        .and_then(|()| w.flush());
+                    failures += written.is_err() as u64;
                 }
+                failures
             })?;
         Ok(Self { tx, thread })
     }
 
-    fn close(self) {
+    /// Close the queue, wait for the writer; the writes that failed.
+    fn close(self) -> u64 {
         drop(self.tx);
-        let _ = self.thread.join();
+        self.thread.join().unwrap_or(0)
     }
 }
 
@@ -467,7 +478,9 @@ fn log_finished_picks(executor: &Executor, io: &mut ExecutionIo<'_>) {
     if executor.picks_finished > io.logged {
         io.logged = executor.picks_finished;
         if let Some(log) = io.picks {
-            let _ = log.tx.try_send(executor.last_outcome().clone());
+            if log.tx.try_send(executor.last_outcome().clone()).is_err() {
+                io.lost += 1;
+            }
         }
     }
 }

@@ -421,6 +421,9 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
     // only over RTDE.
     let execute =
         crate::commands::robot::execution_opt_in(a.execute, cfg.robot.execute, rtde.is_some())?;
+    if a.picks.is_some() && !execute {
+        return bad_input("--picks: records executed picks; it needs --execute");
+    }
     // RTDE: the bridge (and, for rtde-emulator, the controller emulator it talks to).
     let rtde_emulator = match &rtde {
         Some(None) => Some(
@@ -446,7 +449,7 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
         _ => None,
     };
     let execute = execute.then_some(&cfg);
-    let picks = a.picks.as_deref().filter(|_| execute.is_some());
+    let picks = a.picks.as_deref();
     let bridge = match (&rtde, &rtde_emulator) {
         (Some(Some(addr)), _) => Some(dynamo_launcher::robot_bridge::RobotBridge::start(
             &transport, addr, execute, picks,

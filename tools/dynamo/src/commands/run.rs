@@ -63,6 +63,9 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         .transpose()?;
     let execute =
         crate::commands::robot::execution_opt_in(a.execute, cfg.robot.execute, addr.is_some())?;
+    if a.picks.is_some() && !execute {
+        return bad_input("--picks: records executed picks; it needs --execute");
+    }
     if addr.is_some() {
         cfg.robot.state_from_service = true;
     }
@@ -79,7 +82,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
                 &transport,
                 addr,
                 execute.then_some(&cfg),
-                a.picks.as_deref().filter(|_| execute),
+                a.picks.as_deref(),
             )?)
         }
         None => None,
