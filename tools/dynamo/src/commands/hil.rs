@@ -572,6 +572,19 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
                 x.max_tracking_error_rad
             );
         }
+        if let Some(g) = summary.bridge.as_ref().and_then(|b| b.gripper.as_ref()) {
+            println!(
+                "gripper: EPick at {}, {} connection(s), {} status reads, {} requests, exchange p50/max {} us, faults {:?}; picks logged {}, lost {}",
+                g.gripper,
+                g.connections,
+                g.polls,
+                g.requests,
+                g.exchange_us.map_or("-".into(), |q| format!("{:.0}/{:.0}", q[0], q[1])),
+                g.faults,
+                summary.bridge.as_ref().map_or(0, |b| b.picks_logged),
+                summary.bridge.as_ref().map_or(0, |b| b.picks_lost),
+            );
+        }
         if summary.passed {
             println!("HIL PASSED: every decision met its deadline, every frame is accounted for");
         } else {
