@@ -203,25 +203,16 @@ fn a_realsense_style_1280x720_recording_is_replayed_and_decided() {
     );
 }
 
-/// A colour image the synthetic camera does not render yet: a pattern from the mask and the
-/// pixel position, so that any reordering or truncation shows.
-fn test_colour(f: &PreparedFrame) -> Vec<u8> {
-    let w = f.width as usize;
-    (0..f.mask.len())
-        .flat_map(|i| {
-            let (u, v) = (i % w, i / w);
-            [(u % 251) as u8, (v % 241) as u8, f.mask[i].wrapping_mul(40)]
-        })
-        .collect()
-}
-
 #[test]
 fn colour_survives_replay_and_record_bit_for_bit() {
     let src = TempDir::new("camres", "colour_src");
     let out = TempDir::new("camres", "colour_out");
-    let cfg = Config::default();
+    // The synthetic camera's own colour rendering (textures, fabric, light, noise).
+    let mut cfg = Config::default();
+    cfg.camera.colour = true;
     let f = synthetic_frame(&cfg, cfg.camera.seed).frame;
-    let rgb = test_colour(&f);
+    let rgb = f.colour.clone().expect("camera.colour renders colour");
+    assert_eq!(rgb.len(), f.mask.len() * 3);
     let mut meta = f.frame_meta();
     meta.capture_time_ns = 0;
     dynamo_io::recording::write_frame_with_colour(&src, 0, &meta, &f.depth, &f.mask, Some(&rgb))

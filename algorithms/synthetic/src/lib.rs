@@ -3,8 +3,10 @@
 //!
 //! The camera pose of a frame is fixed (`camera.mount = "base"`, the original's back camera)
 //! or FK(q at exposure) * T_flange_camera (`"wrist"`, hand-eye). Scenes live in the bin frame
-//! ([`BinPlacement`]); the camera is moved into it to render.
+//! ([`BinPlacement`]); the camera is moved into it to render. With `camera.colour = true` the
+//! frame also carries an aligned RGB8 image ([`colour`]).
 
+pub mod colour;
 pub mod scene;
 
 use dynamo_contract::{CameraFrame, CameraFrameBuf, PlaneLayout, COLOUR_NONE, COLOUR_RGB8};
@@ -225,6 +227,7 @@ pub struct SyntheticFrame {
 /// (noise seeded by `noise_seed`) with a target chosen among the objects showing at least
 /// `width * height / 500` pixels, or `None` when no object is visible enough. The simulator
 /// renders its settled scenes through this function, so datasets see what the pipeline sees.
+/// With `camera.colour`, the colour image of the scene's [`colour::Look`] comes along.
 pub fn observe_scene(cfg: &Config, scene: &Scene, noise_seed: u64) -> Option<PreparedFrame> {
     let c = &cfg.camera;
     let joints = c.observation_pose_rad;
@@ -246,7 +249,9 @@ pub fn observe_scene(cfg: &Config, scene: &Scene, noise_seed: u64) -> Option<Pre
         joints_rad: joints,
         depth: rendered.depth_counts(c.depth_unit_m as f32),
         mask: rendered.mask,
-        colour: None,
+        colour: c.colour.then(|| {
+            colour::render_colour(scene, &cam, &colour::look_of(scene, scene.seed), noise_seed)
+        }),
     })
 }
 

@@ -462,8 +462,56 @@ pub fn generate_scene(seed: u64, bin: Bin) -> Scene {
     Scene { seed, bin, objects }
 }
 
-/// Distance along `dir` to the bin (interior walls through the opening, else shelf front).
-fn intersect_bin(bin: &Bin, o: Vec3, d: Vec3) -> Option<f32> {
+/// What a camera ray meets first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Hit {
+    /// `scene.objects[index]` at ray parameter `t`.
+    Object {
+        /// Ray parameter (the depth, for a unit-z camera ray).
+        t: f32,
+        /// Index into `scene.objects`.
+        index: usize,
+    },
+    /// An interior wall, the floor or the ceiling of the bin.
+    Bin {
+        /// Ray parameter.
+        t: f32,
+    },
+    /// The pod front around the opening.
+    Front {
+        /// Ray parameter.
+        t: f32,
+    },
+    /// Nothing (the ray leaves the scene).
+    Nothing,
+}
+
+/// The nearest surface along `d` from `o`: the one hit test the depth and the colour
+/// renderers share.
+pub fn nearest_hit(scene: &Scene, o: Vec3, d: Vec3) -> Hit {
+    let mut best = match intersect_bin(&scene.bin, o, d) {
+        Some((t, true)) => Hit::Bin { t },
+        Some((t, false)) => Hit::Front { t },
+        None => Hit::Nothing,
+    };
+    let mut best_t = match best {
+        Hit::Bin { t } | Hit::Front { t } => t,
+        _ => f32::INFINITY,
+    };
+    for (index, obj) in scene.objects.iter().enumerate() {
+        if let Some(t) = obj.intersect(o, d) {
+            if t < best_t {
+                best_t = t;
+                best = Hit::Object { t, index };
+            }
+        }
+    }
+    best
+}
+
+/// Distance along `dir` to the bin and whether it is the interior (walls through the
+/// opening) rather than the shelf front around it.
+fn intersect_bin(bin: &Bin, o: Vec3, d: Vec3) -> Option<(f32, bool)> {
     if d.x <= 1e-9 || o.x >= bin.min.x {
         return None;
     }
@@ -471,7 +519,7 @@ fn intersect_bin(bin: &Bin, o: Vec3, d: Vec3) -> Option<f32> {
     let h = o + d * t_front;
     let inside_opening = h.y > bin.min.y && h.y < bin.max.y && h.z > bin.min.z && h.z < bin.max.z;
     if !inside_opening {
-        return Some(t_front);
+        return Some((t_front, false));
     }
     // Exit of the interior box: the first far slab plane.
     let mut t_exit = (bin.max.x - o.x) / d.x;
@@ -481,7 +529,7 @@ fn intersect_bin(bin: &Bin, o: Vec3, d: Vec3) -> Option<f32> {
             t_exit = t_exit.min((plane - o[i]) / d[i]);
         }
     }
-    Some(t_exit)
+    Some((t_exit, true))
 }
 
 /// Ray-cast a scene. Depth is the optical-axis distance (the ray direction has unit camera
@@ -500,16 +548,11 @@ pub fn render(scene: &Scene, cam: &CameraModel, noise: Noise, noise_seed: u64) -
                 1.0,
             );
             let d = cam.rotation * dc;
-            let mut best = intersect_bin(&scene.bin, cam.position, d).unwrap_or(f32::INFINITY);
-            let mut id = 0u8;
-            for obj in &scene.objects {
-                if let Some(t) = obj.intersect(cam.position, d) {
-                    if t < best {
-                        best = t;
-                        id = obj.id;
-                    }
-                }
-            }
+            let (best, id) = match nearest_hit(scene, cam.position, d) {
+                Hit::Object { t, index } => (t, scene.objects[index].id),
+                Hit::Bin { t } | Hit::Front { t } => (t, 0),
+                Hit::Nothing => (f32::INFINITY, 0),
+            };
             let i = v * w + u;
             if best.is_finite() && best > 0.0 {
                 depth_m[i] = best;

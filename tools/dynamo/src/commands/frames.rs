@@ -233,7 +233,14 @@ pub fn scene(a: SceneArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config)?;
     let sf = synthetic_frame(&cfg, a.seed);
     let f = &sf.frame;
-    let meta_path = recording::write_frame(&a.out, 0, &f.frame_meta(), &f.depth, &f.mask)?;
+    let meta_path = recording::write_frame_with_colour(
+        &a.out,
+        0,
+        &f.frame_meta(),
+        &f.depth,
+        &f.mask,
+        f.colour.as_deref(),
+    )?;
     // Preview: depth colour map, target outlined in white, other objects in grey.
     let (w, h) = (f.width as usize, f.height as usize);
     let valid: Vec<f32> = f
