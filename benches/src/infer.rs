@@ -26,7 +26,12 @@ pub struct BenchModel {
     pub bytes: Vec<u8>,
 }
 
+/// A real crop of a synthetic scene, with its colour channels (for the RGB model; a depth
+/// model reads the first four).
 fn crop_tensor(cfg: &Config) -> Box<CropTensor> {
+    let mut cfg = cfg.clone();
+    cfg.camera.colour = true;
+    let cfg = &cfg;
     let sf = dynamo_synthetic::synthetic_frame(cfg, cfg.camera.seed);
     let f = &sf.frame;
     let view = ImageView {
@@ -42,6 +47,7 @@ fn crop_tensor(cfg: &Config) -> Box<CropTensor> {
     };
     let mut t = boxed_zeroed::<CropTensor>();
     crop(&view, &cfg.crop, &mut CropScratch::new(), &mut t).expect("synthetic frame crops");
+    dynamo_grasp::crop::fill_colour(f.colour.as_deref(), view.width, view.height, &mut t);
     t
 }
 

@@ -15,7 +15,10 @@
 //! are never surfaces: `valid = 0`, mask 0, and x = y = 0, z = `invalid_fill_depth_m`
 //! (metric); in original mode the original's values are kept for the model, but `valid = 0`.
 
-use dynamo_contract::{CameraFrame, CropTensor, GridToPixel, RejectReason, GRID, GRID_CELLS};
+use dynamo_contract::{
+    CameraFrame, CropTensor, GridToPixel, RejectReason, COLOUR_CHANNELS, GRID, GRID_CELLS,
+    TENSOR_CHANNELS, TENSOR_CHANNELS_RGB,
+};
 use dynamo_rt_config::{CropConfig, CropMode};
 
 /// Bin back depth the original preprocessing writes into non-object pixels, metres.
@@ -436,11 +439,41 @@ pub fn crop<D: DepthMetres>(
     out: &mut CropTensor,
 ) -> Result<(), RejectReason> {
     out.intrinsics = img.intrinsics;
-    out.reserved = 0;
+    out.colour = 0;
     match cfg.mode {
         CropMode::Original => crop_original(img, out),
         CropMode::Metric => crop_metric(img, cfg, scratch, out),
     }
+}
+
+/// The colour channels (DYNAMO-GRASP RGB): each cell's r, g, b in 0..1 from the RGB8 pixel
+/// nearest its grid-to-pixel centre, in channels 4..7 of `out` (after a crop: the mapping is
+/// the crop's), `out.colour = 1`; without `rgb` (a frame without colour) the channels are 0
+/// and `out.colour = 0`. `rgb` is aligned to depth, `width` x `height` pixels, 3 bytes each.
+pub fn fill_colour(rgb: Option<&[u8]>, width: usize, height: usize, out: &mut CropTensor) {
+    let (start, end) = (
+        TENSOR_CHANNELS * GRID_CELLS,
+        TENSOR_CHANNELS_RGB * GRID_CELLS,
+    );
+    let Some(rgb) = rgb.filter(|c| c.len() >= width * height * 3 && width > 0 && height > 0) else {
+        out.data[start..end].fill(0.0);
+        out.colour = 0;
+        return;
+    };
+    let map = out.grid_to_pixel;
+    for row in 0..GRID {
+        for col in 0..GRID {
+            let (u, v) = map.pixel(row as f32, col as f32);
+            let u = (u.round().max(0.0) as usize).min(width - 1);
+            let v = (v.round().max(0.0) as usize).min(height - 1);
+            let p = 3 * (v * width + u);
+            let cell = row * GRID + col;
+            for c in 0..COLOUR_CHANNELS {
+                out.data[(TENSOR_CHANNELS + c) * GRID_CELLS + cell] = rgb[p + c] as f32 / 255.0;
+            }
+        }
+    }
+    out.colour = 1;
 }
 
 /// How far beyond its limits a joint position at exposure may read, radians (encoder and
@@ -486,6 +519,15 @@ impl CropStep {
         Some((seg.mask(pixels), target, segments))
     }
 
+    /// Crop camera frame `f` (validated) with its colour, if it has one ([`fill_colour`]):
+    /// what the crop stage runs on every frame.
+    pub fn run_frame(&mut self, f: &CameraFrame, out: &mut CropTensor) -> Result<(), RejectReason> {
+        self.run(&ImageView::of_frame(f), &f.meta().joint_positions_rad, out)?;
+        let m = f.meta();
+        fill_colour(f.colour_pixels(), m.width as usize, m.height as usize, out);
+        Ok(())
+    }
+
     /// Crop `img`, taken at joint state `joints_rad`, into `out` (which carries the joints on).
     pub fn run<D: DepthMetres>(
         &mut self,
@@ -526,6 +568,39 @@ impl CropStep {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn colour_channels_sample_each_cells_pixel() {
+        let mut t: Box<CropTensor> = dynamo_contract::boxed_zeroed();
+        t.grid_to_pixel = GridToPixel {
+            origin_u: 10.0,
+            origin_v: 20.0,
+            step_px: 2.0,
+            reserved: 0.0,
+        };
+        let (w, h) = (600usize, 600usize);
+        // r = u % 256, g = v % 256, b = 7.
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| [(i % w) as u8, (i / w) as u8, 7])
+            .collect();
+        fill_colour(Some(&rgb), w, h, &mut t);
+        assert_eq!(t.colour, 1);
+        let at = |c: usize, row: usize, col: usize| {
+            t.data[(TENSOR_CHANNELS + c) * GRID_CELLS + row * GRID + col]
+        };
+        for (row, col) in [(0usize, 0usize), (3, 5), (255, 255), (100, 17)] {
+            let (u, v) = (10 + 2 * col, 20 + 2 * row);
+            assert_eq!(at(0, row, col), (u % 256) as f32 / 255.0);
+            assert_eq!(at(1, row, col), (v % 256) as f32 / 255.0);
+            assert_eq!(at(2, row, col), 7.0 / 255.0);
+        }
+        // No colour: zeroed and flagged off.
+        fill_colour(None, w, h, &mut t);
+        assert_eq!(t.colour, 0);
+        assert!(t.data[TENSOR_CHANNELS * GRID_CELLS..]
+            .iter()
+            .all(|v| *v == 0.0));
+    }
     use super::*;
     use dynamo_contract::boxed_zeroed;
 

@@ -45,7 +45,7 @@ impl Decider {
     pub fn new(cfg: &Config) -> Result<Self, ModelError> {
         Ok(Self {
             crop: CropStep::new(cfg),
-            scorer: Scorer::new(&cfg.infer, &cfg.tool)?,
+            scorer: Scorer::for_config(cfg)?,
             candidates: CandidateStep::new(&cfg.cluster, &cfg.infer, &cfg.tool),
             planner: ReachPlanner::new(cfg),
             tensor: boxed_zeroed(),
@@ -64,16 +64,19 @@ impl Decider {
         state: &ArmState,
         out: &mut GraspDecision,
     ) -> Result<(), RejectReason> {
-        let result = frame.validate().and_then(|()| {
-            self.decide(
-                &ImageView::of_frame(frame),
-                &frame.meta().joint_positions_rad,
+        // The crop stage's own step: the frame's colour comes along for an RGB model.
+        let result = frame
+            .validate()
+            .and_then(|()| self.crop.run_frame(frame, &mut self.tensor))
+            .and_then(|()| self.rank_cropped().map(|_| ()));
+        match result {
+            Ok(()) => self.planner.plan(
+                self.ranked.used(),
+                &self.tensor.joint_positions_rad,
                 state,
                 out,
-            )
-        });
-        if let Err(reason) = result {
-            Self::write_rejected(reason, out);
+            ),
+            Err(reason) => Self::write_rejected(reason, out),
         }
         result
     }
@@ -111,6 +114,11 @@ impl Decider {
         joints_rad: &[f64; 6],
     ) -> Result<&[GraspCandidate], RejectReason> {
         self.crop.run(view, joints_rad, &mut self.tensor)?;
+        self.rank_cropped()
+    }
+
+    /// Steps 2 and 3 on the tensor the crop just wrote.
+    fn rank_cropped(&mut self) -> Result<&[GraspCandidate], RejectReason> {
         self.scorer.score(&self.tensor, &mut self.maps)?;
         let limit = self.candidates.max_candidates().min(MAX_CANDIDATES);
         let n = self.candidates.run(

@@ -15,6 +15,7 @@
 
 use dynamo_contract::{
     AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS, MAX_MAPS, TENSOR_CHANNELS,
+    TENSOR_CHANNELS_RGB,
 };
 use std::path::Path;
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
@@ -25,6 +26,8 @@ use tract_onnx::tract_hir::infer::Factoid;
 pub struct OnnxModel {
     state: TypedSimpleState,
     maps: usize,
+    /// Input channels: 4 (x, y, z, mask) or 7 (and r, g, b: DYNAMO-GRASP RGB).
+    channels: usize,
     input_name: String,
     output_name: String,
     /// tract's matmul executor for this model's runs (single-threaded unless asked).
@@ -115,12 +118,17 @@ impl OnnxModel {
             .node(model.output_outlets().map_err(|e| startup(path, e))?[0].node)
             .name
             .clone();
-        let want_in = [1usize, TENSOR_CHANNELS, GRID, GRID];
+        // 4 channels (x, y, z, mask), or 7 with colour (DYNAMO-GRASP RGB); a model that
+        // leaves the shape open gets the depth tensor.
+        let mut want_in = [1usize, TENSOR_CHANNELS, GRID, GRID];
         {
             let f = model.input_fact(0).map_err(|e| startup(path, e))?;
             if let Some(s) = shape_of(f) {
-                if s != want_in {
-                    return Err(startup(path, format!("input '{input_name}' has shape {s:?}; expected {want_in:?} (x, y, z, mask)")));
+                let rgb = [1usize, TENSOR_CHANNELS_RGB, GRID, GRID];
+                if s == rgb {
+                    want_in = rgb;
+                } else if s != want_in {
+                    return Err(startup(path, format!("input '{input_name}' has shape {s:?}; expected {want_in:?} (x, y, z, mask) or {rgb:?} (x, y, z, mask, r, g, b)")));
                 }
             }
             if let Some(dt) = f.datum_type.concretize() {
@@ -138,7 +146,7 @@ impl OnnxModel {
         let typed = model.into_typed().map_err(|e| {
             startup(
                 path,
-                format!("cannot be typed for a 1x4x256x256 float32 input: {e}"),
+                format!("cannot be typed for a {want_in:?} float32 input: {e}"),
             )
         })?;
         let out_fact = typed.output_fact(0).map_err(|e| startup(path, e))?.clone();
@@ -172,6 +180,7 @@ impl OnnxModel {
         let mut m = Self {
             state,
             maps,
+            channels: want_in[1],
             input_name,
             output_name,
             executor: executor_for(threads),
@@ -202,6 +211,11 @@ impl OnnxModel {
         self.maps
     }
 
+    /// Input channels: 4 (x, y, z, mask) or 7 (with r, g, b).
+    pub fn input_channels(&self) -> usize {
+        self.channels
+    }
+
     /// The input and output node names.
     pub fn io_names(&self) -> (&str, &str) {
         (&self.input_name, &self.output_name)
@@ -209,8 +223,12 @@ impl OnnxModel {
 
     /// Run on one tensor; write the maps into the loaned sample.
     pub fn run(&mut self, t: &CropTensor, out: &mut AffordanceMaps) -> Result<(), RejectReason> {
+        if self.channels == TENSOR_CHANNELS_RGB && t.colour != 1 {
+            return Err(RejectReason::NoColour);
+        }
         // tract consumes owned input tensors: one 1 MiB allocation + copy per frame.
-        let input = Tensor::from_shape::<f32>(&[1, TENSOR_CHANNELS, GRID, GRID], &t.data)
+        let c = self.channels;
+        let input = Tensor::from_shape::<f32>(&[1, c, GRID, GRID], &t.data[..c * GRID_CELLS])
             .map_err(|_| RejectReason::InferenceFailed)?;
         let (state, exec) = (&mut self.state, self.executor.clone());
         let result = multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))

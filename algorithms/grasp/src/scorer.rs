@@ -31,13 +31,19 @@ pub fn builtin_model(m: BuiltinModel) -> (&'static [u8], &'static str) {
             include_bytes!("../../../models/ablations/dynamo_grasp_no_penalty.onnx"),
             "models/ablations/dynamo_grasp_no_penalty.onnx (built in)",
         ),
+        BuiltinModel::DynamoGraspRgb => (
+            include_bytes!("../../../models/dynamo_grasp_rgb.onnx"),
+            "models/dynamo_grasp_rgb.onnx (built in)",
+        ),
     }
 }
 
 use crate::normals::NormalMap;
 use crate::onnx::{self, ModelError};
 use crate::seal::{self, SealParams};
-use dynamo_contract::{AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS};
+use dynamo_contract::{
+    AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS, TENSOR_CHANNELS_RGB,
+};
 use dynamo_rt_config::{BuiltinModel, InferConfig, Scorer as ScorerKind, ToolConfig};
 
 /// Wire code of each scorer in [`AffordanceMaps::scorer`].
@@ -111,6 +117,26 @@ impl Scorer {
             normal_radius_m: cfg.normal_radius_m as f32,
             normals: NormalMap::new(),
         })
+    }
+
+    /// [`Scorer::new`] for a whole configuration, refusing (at start-up) a colour model
+    /// without colour frames: a model with 7 input channels (x, y, z, mask, r, g, b) needs
+    /// `camera.colour = true`.
+    pub fn for_config(cfg: &dynamo_rt_config::Config) -> Result<Self, ModelError> {
+        let s = Self::new(&cfg.infer, &cfg.tool)?;
+        if let Some(m) = &s.model {
+            if m.input_channels() == TENSOR_CHANNELS_RGB && !cfg.camera.colour {
+                return Err(ModelError {
+                    path: if cfg.infer.model_path.is_empty() {
+                        builtin_model(cfg.infer.builtin_model).1.to_string()
+                    } else {
+                        cfg.infer.model_path.clone()
+                    },
+                    detail: "takes 7 input channels (x, y, z, mask, r, g, b) but camera.colour = false: the frames carry no colour".into(),
+                });
+            }
+        }
+        Ok(s)
     }
 
     /// Which producer this is.

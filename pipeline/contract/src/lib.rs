@@ -27,8 +27,12 @@ pub use camera::{
 pub const GRID: usize = 256;
 /// Cells of one grid channel.
 pub const GRID_CELLS: usize = GRID * GRID;
-/// Channels of the crop tensor: x, y, z (metres, camera frame) and target mask.
+/// Channels of the depth crop tensor: x, y, z (metres, camera frame) and target mask.
 pub const TENSOR_CHANNELS: usize = 4;
+/// Colour channels after them (DYNAMO-GRASP RGB): r, g, b in 0..1.
+pub const COLOUR_CHANNELS: usize = 3;
+/// Channels the tensor has room for: x, y, z, mask, r, g, b.
+pub const TENSOR_CHANNELS_RGB: usize = TENSOR_CHANNELS + COLOUR_CHANNELS;
 /// Most maps one affordance sample carries: affordance, roll, pitch.
 pub const MAX_MAPS: usize = 3;
 /// Capacity of the candidates edge.
@@ -103,11 +107,13 @@ pub enum RejectReason {
     /// The camera frame's colour format is unknown, or colour arrived where the pipeline has
     /// no room for it.
     BadColour = 12,
+    /// The model takes colour (x, y, z, mask, r, g, b) and the frame has none.
+    NoColour = 13,
 }
 
 impl RejectReason {
     /// All reasons, for tables.
-    pub const ALL: [RejectReason; 12] = [
+    pub const ALL: [RejectReason; 13] = [
         Self::BadDimensions,
         Self::BadIntrinsics,
         Self::BadDepthUnit,
@@ -120,6 +126,7 @@ impl RejectReason {
         Self::TensorUnavailable,
         Self::FrameTooLarge,
         Self::BadColour,
+        Self::NoColour,
     ];
 
     /// Wire code.
@@ -147,6 +154,7 @@ impl RejectReason {
             Self::TensorUnavailable => "tensor_unavailable",
             Self::FrameTooLarge => "frame_too_large",
             Self::BadColour => "bad_colour",
+            Self::NoColour => "no_colour",
         }
     }
 }
@@ -203,11 +211,14 @@ pub struct CropTensor {
     pub target_cells: u32,
     /// Crop mode code: 0 = original, 1 = metric.
     pub mode: u32,
-    /// Reserved, 0.
-    pub reserved: u32,
+    /// 1 when channels 4..7 hold the frame's colour (r, g, b in 0..1, sampled at each
+    /// cell's pixel), 0 when the frame had none (then they are 0).
+    pub colour: u32,
     /// `data[c * GRID_CELLS + row * GRID + col]`; channels x, y, z in metres (camera frame),
-    /// mask in {0, 1}. Cells without a valid surface have `valid = 0`.
-    pub data: [f32; TENSOR_CHANNELS * GRID_CELLS],
+    /// mask in {0, 1}, then r, g, b. Cells without a valid surface have `valid = 0`. A
+    /// depth model reads the first [`TENSOR_CHANNELS`], an RGB model all
+    /// [`TENSOR_CHANNELS_RGB`].
+    pub data: [f32; TENSOR_CHANNELS_RGB * GRID_CELLS],
     /// 1 where the cell holds a measured surface point, 0 where it was filled.
     pub valid: [u8; GRID_CELLS],
 }
@@ -231,7 +242,7 @@ impl CropTensor {
         self.target_id = other.target_id;
         self.target_cells = other.target_cells;
         self.mode = other.mode;
-        self.reserved = other.reserved;
+        self.colour = other.colour;
         self.data.copy_from_slice(&other.data);
         self.valid.copy_from_slice(&other.valid);
     }

@@ -1,6 +1,6 @@
 //! Crop stage: camera frame in, tensor out ([`dynamo_grasp::crop::CropStep`]).
 
-use dynamo_grasp::crop::{CropStep, ImageView};
+use dynamo_grasp::crop::CropStep;
 use dynamo_pipeline::frames::{CameraFrame, CropTensor, FrameHeader, RejectReason};
 use dynamo_pipeline::runtime::Stage;
 use dynamo_rt_config::Config;
@@ -29,11 +29,7 @@ impl Stage for CropStage {
         input: &CameraFrame,
         out: &mut CropTensor,
     ) -> Result<(), RejectReason> {
-        self.step.run(
-            &ImageView::of_frame(input),
-            &input.meta().joint_positions_rad,
-            out,
-        )
+        self.step.run_frame(input, out)
     }
 
     fn reject(&mut self, _h: &FrameHeader, _r: RejectReason, out: &mut CropTensor) {

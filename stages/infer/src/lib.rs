@@ -16,8 +16,7 @@ impl InferStage {
     /// Build (and validate) the scorer at start-up.
     pub fn new(cfg: &Config) -> Result<Self, PipelineError> {
         Ok(Self {
-            scorer: Scorer::new(&cfg.infer, &cfg.tool)
-                .map_err(|e| PipelineError::Startup(e.to_string()))?,
+            scorer: Scorer::for_config(cfg).map_err(|e| PipelineError::Startup(e.to_string()))?,
         })
     }
 }

@@ -19,7 +19,7 @@ use crate::config::SimConfig;
 use crate::episode::{prepare, Episode};
 use crate::grasp::Outcome;
 use crate::label::{outcome_counts, refusal_counts, LabelledGrasp, Labeller};
-use dynamo_contract::{GRID, GRID_CELLS, TENSOR_CHANNELS};
+use dynamo_contract::{GRID, GRID_CELLS, TENSOR_CHANNELS, TENSOR_CHANNELS_RGB};
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::planner::ReachPlanner;
 use dynamo_io::npy::write_npy_f32;
@@ -197,10 +197,16 @@ fn generate_scene_files(
     let dir = plan.out.join("scenes");
     let input = dir.join(format!("{index:06}.input.npy"));
     let label = dir.join(format!("{index:06}.label.npy"));
+    // With camera.colour the input carries r, g, b after x, y, z, mask (7 channels).
+    let channels = if ep.tensor.colour == 1 {
+        TENSOR_CHANNELS_RGB
+    } else {
+        TENSOR_CHANNELS
+    };
     write_npy_f32(
         &input,
-        &[TENSOR_CHANNELS as u64, GRID as u64, GRID as u64],
-        &ep.tensor.data[..TENSOR_CHANNELS * GRID_CELLS],
+        &[channels as u64, GRID as u64, GRID as u64],
+        &ep.tensor.data[..channels * GRID_CELLS],
     )
     .map_err(|e| e.to_string())?;
     write_npy_f32(&label, &[GRID as u64, GRID as u64], &labels).map_err(|e| e.to_string())?;

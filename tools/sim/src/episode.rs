@@ -81,7 +81,14 @@ pub fn crop_frame(
         target_id: frame.target_id,
     };
     out.joint_positions_rad = frame.joints_rad;
-    crop(&view, &cfg.crop, scratch, out)
+    crop(&view, &cfg.crop, scratch, out)?;
+    dynamo_grasp::crop::fill_colour(
+        frame.colour.as_deref(),
+        frame.width as usize,
+        frame.height as usize,
+        out,
+    );
+    Ok(())
 }
 
 /// Prepare the scene of `seed`.

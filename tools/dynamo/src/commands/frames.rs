@@ -192,7 +192,11 @@ pub fn crop(a: CropArgs) -> Result<ExitCode> {
     };
     let f = load_frame(&a.dir, &a.meta)?;
     let t = crop_recorded(&f, &cfg.crop)?;
-    write_npy_f32(&a.out, &[4, GRID as u64, GRID as u64], &t.data)?;
+    write_npy_f32(
+        &a.out,
+        &[4, GRID as u64, GRID as u64],
+        &t.data[..4 * GRID * GRID],
+    )?;
     println!(
         "wrote {} (4x256x256 float32, mode {}, target {}, {} target cells, window origin ({}, {}) step {} px)",
         a.out.display(),

@@ -49,13 +49,16 @@ pub fn model_run(a: ModelRunArgs) -> Result<ExitCode> {
     for p in &a.inputs {
         let (shape, data) = read_input(dynamo_io::npy::read_npy_f32(p))?;
         let n: u64 = shape.iter().product();
-        if n as usize != TENSOR_CHANNELS * GRID_CELLS || data.len() != n as usize {
+        let want = model.input_channels() * GRID_CELLS;
+        if n as usize != want || data.len() != n as usize {
+            let c = model.input_channels();
             return bad_input(format!(
-                "{}: shape {shape:?}; expected (4, 256, 256) or (1, 4, 256, 256) float32",
+                "{}: shape {shape:?}; the model takes ({c}, 256, 256) or (1, {c}, 256, 256) float32",
                 p.display()
             ));
         }
-        t.data.copy_from_slice(&data);
+        t.data[..want].copy_from_slice(&data);
+        t.colour = (model.input_channels() == TENSOR_CHANNELS_RGB) as u32;
         model
             .run(&t, &mut out)
             .map_err(|r| anyhow!("{}: inference failed ({r:?})", p.display()))?;

@@ -15,8 +15,10 @@
 use crate::cli::{bad_input, load_config, ConfigArgs};
 use anyhow::{Context, Result};
 use clap::Args;
-use dynamo_contract::{boxed_zeroed, CameraFrame, CropTensor, GRID, GRID_CELLS, TENSOR_CHANNELS};
-use dynamo_grasp::crop::{CropStep, ImageView};
+use dynamo_contract::{
+    boxed_zeroed, CameraFrame, CropTensor, GRID, GRID_CELLS, TENSOR_CHANNELS, TENSOR_CHANNELS_RGB,
+};
+use dynamo_grasp::crop::CropStep;
 use dynamo_io::npy::write_npy_f32;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -119,11 +121,7 @@ pub fn dataset(a: DatasetArgs) -> Result<ExitCode> {
             *left_out.entry(format!("frame_{}", r.name())).or_insert(0) += 1;
             continue;
         }
-        if let Err(r) = step.run(
-            &ImageView::of_frame(frame),
-            &frame.meta().joint_positions_rad,
-            &mut tensor,
-        ) {
+        if let Err(r) = step.run_frame(frame, &mut tensor) {
             *left_out.entry(format!("crop_{}", r.name())).or_insert(0) += 1;
             continue;
         }
@@ -139,8 +137,17 @@ pub fn dataset(a: DatasetArgs) -> Result<ExitCode> {
         let index = entries.len();
         let input = format!("scenes/{index:06}.input.npy");
         let label = format!("scenes/{index:06}.label.npy");
-        let shape = [TENSOR_CHANNELS as u64, GRID as u64, GRID as u64];
-        write_npy_f32(&a.out.join(&input), &shape, &tensor.data)?;
+        let channels = if tensor.colour == 1 {
+            TENSOR_CHANNELS_RGB
+        } else {
+            TENSOR_CHANNELS
+        };
+        let shape = [channels as u64, GRID as u64, GRID as u64];
+        write_npy_f32(
+            &a.out.join(&input),
+            &shape,
+            &tensor.data[..channels * GRID_CELLS],
+        )?;
         labels.fill(UNLABELLED);
         labels[row * GRID + col] = score as f32;
         write_npy_f32(&a.out.join(&label), &[GRID as u64, GRID as u64], &labels)?;
