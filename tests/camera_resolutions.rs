@@ -303,3 +303,34 @@ fn colour_survives_replay_and_record_bit_for_bit() {
         "{err}"
     );
 }
+
+/// DYNAMO-GRASP RGB in the pipeline: the built-in 7-channel model decides on the synthetic
+/// camera's colour frames, every grasp on the target; without `camera.colour` it is refused
+/// at start-up, naming the key.
+#[test]
+fn the_rgb_model_decides_on_colour_frames_and_is_refused_without_them() {
+    synthetic_run(
+        "rgb640",
+        640,
+        480,
+        dynamo_rt_config::DYNAMO_GRASP_INTRINSICS_PX,
+        &[
+            "camera.colour=true",
+            "infer.builtin_model=\"dynamo-grasp-rgb\"",
+        ],
+    );
+    let iso = Isolation::new("rgbnocolour");
+    let out = dynamo()
+        .args(["run", "--frames", "3"])
+        .args(["--set", "infer.builtin_model=\"dynamo-grasp-rgb\""])
+        .args(iso.args())
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("dynamo_grasp_rgb.onnx") && err.contains("camera.colour = false"),
+        "{err}"
+    );
+    iso.assert_clean();
+}

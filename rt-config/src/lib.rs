@@ -447,14 +447,18 @@ pub enum BuiltinModel {
     DynamoGraspMsr,
     /// The thesis' "Dyn w/o PEN" ablation: trained on labels without the p_move penalty.
     DynamoGraspNoPenalty,
+    /// DYNAMO-GRASP RGB (thesis 3.11): the shipped model's recipe on x, y, z, mask, r, g, b
+    /// (needs `camera.colour = true`).
+    DynamoGraspRgb,
 }
 
 impl BuiltinModel {
     /// Every built-in model.
-    pub const ALL: [BuiltinModel; 3] = [
+    pub const ALL: [BuiltinModel; 4] = [
         BuiltinModel::DynamoGrasp,
         BuiltinModel::DynamoGraspMsr,
         BuiltinModel::DynamoGraspNoPenalty,
+        BuiltinModel::DynamoGraspRgb,
     ];
 
     /// Its name in configuration files.
@@ -463,6 +467,7 @@ impl BuiltinModel {
             BuiltinModel::DynamoGrasp => "dynamo-grasp",
             BuiltinModel::DynamoGraspMsr => "dynamo-grasp-msr",
             BuiltinModel::DynamoGraspNoPenalty => "dynamo-grasp-no-penalty",
+            BuiltinModel::DynamoGraspRgb => "dynamo-grasp-rgb",
         }
     }
 }

@@ -21,7 +21,10 @@ LABELS = ("penalty", "no-penalty")
 
 
 def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty"):
-    """Inputs (N, 4, 256, 256) float32, labels (N, 256, 256) float32, manifest entries.
+    """Inputs (N, C, 256, 256) float32, labels (N, 256, 256) float32, manifest entries.
+
+    C is 4 (x, y, z, mask) or, for a dataset generated with `camera.colour = true`, 7 (and
+    r, g, b in 0..1: DYNAMO-GRASP RGB); every scene of a dataset has the same C.
 
     `labels`: "penalty" reads the dataset's label maps (a success scores 1 - p_move by the
     original's rule); "no-penalty" rebuilds them from the manifest's grasps with every success
@@ -35,13 +38,16 @@ def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty"):
         raise ValueError(f"{dataset_dir}/manifest.json: format {manifest.get('format')!r}")
     entries = manifest["entries"][:limit] if limit else manifest["entries"]
     n = len(entries)
-    x = np.empty((n, 4, 256, 256), np.float32)
+    channels = np.load(dataset_dir / entries[0]["input"], mmap_mode="r").shape[0] if n else 4
+    if channels not in (4, 7):
+        raise ValueError(f"{entries[0]['input']}: {channels} channels; expected 4 or 7")
+    x = np.empty((n, channels, 256, 256), np.float32)
     y = np.empty((n, 256, 256), np.float32)
     for i, e in enumerate(entries):
         xi = np.load(dataset_dir / e["input"])
         yi = np.load(dataset_dir / e["label"])
-        if xi.shape != (4, 256, 256) or yi.shape != (256, 256):
-            raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}")
+        if xi.shape != (channels, 256, 256) or yi.shape != (256, 256):
+            raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}; expected ({channels}, 256, 256)")
         x[i] = xi
         if labels == "no-penalty":
             yi = np.full((256, 256), UNLABELLED, np.float32)
@@ -57,11 +63,30 @@ def split(n: int, val_fraction: float):
     return np.arange(0, n - k), np.arange(n - k, n)
 
 
-def augment(x: torch.Tensor, y: torch.Tensor, gen: torch.Generator, max_sigma_m: float = 0.003):
-    """Noise and flips on a batch (in place on copies)."""
+def augment(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    gen: torch.Generator,
+    max_sigma_m: float = 0.003,
+    colour_dropout: float = 0.5,
+):
+    """Noise and flips on a batch (in place on copies); with colour channels also colour
+    jitter (per-sample channel gains 0.7-1.3 and a random channel order) and colour dropout
+    (the channels set to neutral grey for `colour_dropout` of the samples). The scenes'
+    colours are random and say nothing of a grasp by themselves: without these, a small
+    network trained on 1900 scenes learns the colours instead of the geometry (val pick
+    quality 0.24 against the depth model's 0.73 here), with them it must work from depth
+    and may use colour where it helps (edges, labels)."""
     x = x.clone()
     y = y.clone()
     b = x.shape[0]
+    if x.shape[1] == 7:
+        gains = 0.7 + 0.6 * torch.rand(b, 3, 1, 1, generator=gen)
+        order = torch.argsort(torch.rand(b, 3, generator=gen), dim=1)
+        rgb = torch.gather(x[:, 4:7], 1, order[:, :, None, None].expand(-1, -1, 256, 256))
+        rgb = (rgb * gains).clamp(0, 1)
+        drop = (torch.rand(b, generator=gen) < colour_dropout)[:, None, None, None]
+        x[:, 4:7] = torch.where(drop, torch.full_like(rgb, 0.5), rgb)
     sigma = torch.rand(b, 1, 1, 1, generator=gen) * max_sigma_m
     field = torch.randn(b, 3, 16, 16, generator=gen)
     field = F.interpolate(field, size=(256, 256), mode="bilinear", align_corners=False)

@@ -22,13 +22,14 @@ OPSET = 17
 
 def export(model: torch.nn.Module, out: Path) -> None:
     model.eval()
-    dummy = torch.zeros(1, 4, 256, 256)
+    channels = getattr(model, "in_channels", 4)
+    dummy = torch.zeros(1, channels, 256, 256)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
         model,
         (dummy,),
         str(out),
-        input_names=["xyzm"],
+        input_names=["xyzm" if channels == 4 else "xyzmrgb"],
         output_names=["affordance"],
         opset_version=OPSET,
         dynamo=False,
@@ -43,7 +44,7 @@ def onnxruntime_max_diff(model: torch.nn.Module, path: Path, inputs: np.ndarray)
     with torch.no_grad():
         for x in inputs:
             ref = model(torch.from_numpy(x[None])).numpy()
-            got = sess.run(None, {"xyzm": x[None]})[0]
+            got = sess.run(None, {sess.get_inputs()[0].name: x[None]})[0]
             worst = max(worst, float(np.abs(ref - got).max()))
     return worst
 

@@ -24,9 +24,13 @@ Z_SCALE_M = 0.1
 
 
 def normalise(x: torch.Tensor) -> torch.Tensor:
+    """x, y, z to about unit scale, the mask as it is; r, g, b (if any) centred."""
     xy = x[:, 0:2] / XY_SCALE_M
     z = (x[:, 2:3] - Z_CENTRE_M) / Z_SCALE_M
-    return torch.cat([xy, z, x[:, 3:4]], dim=1)
+    parts = [xy, z, x[:, 3:4]]
+    if x.shape[1] > 4:
+        parts.append((x[:, 4:7] - 0.5) / 0.25)
+    return torch.cat(parts, dim=1)
 
 
 def conv_bn(cin, cout, stride=1, dilation=1):
@@ -40,10 +44,11 @@ def conv_bn(cin, cout, stride=1, dilation=1):
 class FastAffordanceNet(nn.Module):
     """Strided conv encoder, one skip, DepthToSpace decoder. ``width`` scales all channels."""
 
-    def __init__(self, width: int = 16):
+    def __init__(self, width: int = 16, in_channels: int = 4):
         super().__init__()
         w = width
-        self.stem = conv_bn(4, w, stride=2)  # 128
+        self.in_channels = in_channels
+        self.stem = conv_bn(in_channels, w, stride=2)  # 128
         self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
         self.enc2 = nn.Sequential(conv_bn(2 * w, 3 * w, stride=2), conv_bn(3 * w, 3 * w))  # 32
         self.enc3 = nn.Sequential(
@@ -150,16 +155,19 @@ class DynamoGraspLinformer(nn.Module):
         return torch.sigmoid(self.decoder(c.reshape(b, 1, 32, 32)))
 
 
-def build(name: str, width: int = 16) -> nn.Module:
+def build(name: str, width: int = 16, in_channels: int = 4) -> nn.Module:
+    """`in_channels` 4 (x, y, z, mask) or 7 (and r, g, b: DYNAMO-GRASP RGB; fast only)."""
     if name == "fast":
-        return FastAffordanceNet(width)
+        return FastAffordanceNet(width, in_channels)
     if name == "reference":
+        if in_channels != 4:
+            raise ValueError("the reference network takes 4 channels")
         return DynamoGraspLinformer()
     raise ValueError(f"unknown architecture {name!r} (fast, reference)")
 
 
 def macs(model: nn.Module) -> int:
-    """Multiply-accumulates of one 1x4x256x256 forward pass (convolutions and linears)."""
+    """Multiply-accumulates of one forward pass on 1xCx256x256 (convolutions and linears)."""
     total = 0
 
     def hook(mod, inp, out):
@@ -174,7 +182,7 @@ def macs(model: nn.Module) -> int:
     hs = [m.register_forward_hook(hook) for m in model.modules()]
     with torch.no_grad():
         model.eval()
-        model(torch.zeros(1, 4, 256, 256))
+        model(torch.zeros(1, getattr(model, "in_channels", 4), 256, 256))
     for h in hs:
         h.remove()
     return total

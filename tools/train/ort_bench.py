@@ -22,7 +22,8 @@ def main() -> None:
     so.inter_op_num_threads = 1
     sess = ort.InferenceSession(a.model, so, providers=["CPUExecutionProvider"])
     name = sess.get_inputs()[0].name
-    x = np.zeros((1, 4, 256, 256), np.float32)
+    channels = sess.get_inputs()[0].shape[1]
+    x = np.zeros((1, channels if isinstance(channels, int) else 4, 256, 256), np.float32)
     x[:, 2] = 0.5
     for _ in range(3):
         sess.run(None, {name: x})

@@ -160,7 +160,7 @@ def main() -> int:
         print(f"{len(x)} scenes ({len(tr)} train, {len(va)} val), labels {args.labels}, loss {args.loss}, "
               f"{world} rank(s), loaded in {time.time() - t0:.0f} s", flush=True)
 
-    model = models.build(args.arch, args.width).to(device)
+    model = models.build(args.arch, args.width, in_channels=x.shape[1]).to(device)
     net = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel

@@ -52,10 +52,11 @@ pub enum Method {
 }
 
 /// The method names `--methods` takes, in the thesis' Table 3.4 order, then the VLM method.
-pub const METHOD_NAMES: [&str; 6] = [
+pub const METHOD_NAMES: [&str; 7] = [
     "model",
     "model-msr",
     "model-no-penalty",
+    "model-rgb",
     "seal",
     "centroid",
     "vlm",
@@ -73,6 +74,7 @@ impl Method {
             "model-no-penalty" => {
                 scorer(ScorerKind::Model, Some(BuiltinModel::DynamoGraspNoPenalty))
             }
+            "model-rgb" => scorer(ScorerKind::Model, Some(BuiltinModel::DynamoGraspRgb)),
             "vlm" => Ok(Self::Vlm),
             other => Err(format!(
                 "--methods: unknown method {other:?} (expected {})",
@@ -90,6 +92,7 @@ impl Method {
                 (ScorerKind::Seal, _) => "seal",
                 (ScorerKind::Model, Some(BuiltinModel::DynamoGraspMsr)) => "model-msr",
                 (ScorerKind::Model, Some(BuiltinModel::DynamoGraspNoPenalty)) => "model-no-penalty",
+                (ScorerKind::Model, Some(BuiltinModel::DynamoGraspRgb)) => "model-rgb",
                 (ScorerKind::Model, _) => "model",
             },
         }
@@ -101,6 +104,7 @@ impl Method {
             "model" => "DYNAMO-GRASP (Dyn(Full): L_Ymax, p_move penalty)",
             "model-msr" => "Dyn w/ MSR (plain MSE loss)",
             "model-no-penalty" => "Dyn w/o PEN (labels without p_move)",
+            "model-rgb" => "DYNAMO-GRASP RGB (x, y, z, mask, r, g, b)",
             "seal" => "DexNet 3.0 stand-in: analytic seal x gravity wrench, not GQ-CNN 3.0",
             "vlm" => "VLM zero-shot (thesis ch. 4), three prompted rounds",
             _ => "Centroid",

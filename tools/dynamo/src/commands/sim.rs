@@ -133,7 +133,9 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 5)]
     grasps: usize,
     /// Methods, comma-separated: model (DYNAMO-GRASP), model-msr, model-no-penalty (the
-    /// thesis' ablations, built in), seal (the DexNet 3.0 stand-in), centroid.
+    /// thesis' ablations, built in), model-rgb (DYNAMO-GRASP RGB, built in; turns
+    /// camera.colour on, which leaves the other methods' scenes and results as they are),
+    /// seal (the DexNet 3.0 stand-in), centroid.
     #[arg(long, default_value = "model,model-msr,model-no-penalty,seal,centroid")]
     methods: String,
     /// First held-out seed (scene i: seed + i).
@@ -434,6 +436,11 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     };
     if let Some(m) = &a.model {
         cfg.infer.model_path = m.display().to_string();
+    }
+    // The RGB model needs the scenes' colour; the other methods read only the first four
+    // channels, and colour draws from its own seed: their scenes and results do not change.
+    if methods.iter().any(|m| m.name() == "model-rgb") {
+        cfg.camera.colour = true;
     }
     let methods_have_vlm = methods.contains(&Method::Vlm);
     let (lo, hi) = (a.seed, a.seed + a.scenes as u64);
