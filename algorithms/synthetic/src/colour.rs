@@ -296,12 +296,7 @@ pub fn render_colour(scene: &Scene, cam: &CameraModel, look: &Look, noise_seed: 
     let gauss = Normal::new(0.0f32, look.noise_sigma.max(0.0)).expect("sigma >= 0");
     for v in 0..h {
         for u in 0..w {
-            let dc = Vec3::new(
-                (u as f32 - cam.cx) / cam.fx,
-                (v as f32 - cam.cy) / cam.fy,
-                1.0,
-            );
-            let d = cam.rotation * dc;
+            let d = cam.ray(u, v);
             let surface = crate::scene::nearest_hit(scene, cam.position, d);
             let (albedo, normal) = match surface {
                 crate::scene::Hit::Object { t, index } => {

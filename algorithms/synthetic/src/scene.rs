@@ -177,6 +177,17 @@ pub struct CameraModel {
 }
 
 impl CameraModel {
+    /// The ray through pixel (u, v) in the scene frame, scaled to unit optical-axis length
+    /// (so a hit's ray parameter is its depth).
+    pub fn ray(&self, u: usize, v: usize) -> Vec3 {
+        self.rotation
+            * Vec3::new(
+                (u as f32 - self.cx) / self.fx,
+                (v as f32 - self.cy) / self.fy,
+                1.0,
+            )
+    }
+
     /// Intrinsics for a horizontal field of view, principal point at the image centre.
     pub fn with_hfov(width: usize, height: usize, hfov_deg: f64) -> Self {
         let fx = (width as f64 / 2.0) / (hfov_deg.to_radians() / 2.0).tan();
@@ -542,12 +553,7 @@ pub fn render(scene: &Scene, cam: &CameraModel, noise: Noise, noise_seed: u64) -
     let gauss = Normal::new(0.0f32, noise.sigma_m.max(0.0)).expect("sigma >= 0");
     for v in 0..h {
         for u in 0..w {
-            let dc = Vec3::new(
-                (u as f32 - cam.cx) / cam.fx,
-                (v as f32 - cam.cy) / cam.fy,
-                1.0,
-            );
-            let d = cam.rotation * dc;
+            let d = cam.ray(u, v);
             let (best, id) = match nearest_hit(scene, cam.position, d) {
                 Hit::Object { t, index } => (t, scene.objects[index].id),
                 Hit::Bin { t } | Hit::Front { t } => (t, 0),
