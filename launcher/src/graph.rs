@@ -138,7 +138,7 @@ pub fn pipeline_graph() -> Graph<StageNode> {
         node(
             StageDecl::publishing::<CropTensor>(
                 "crop",
-                "the target window cut into the 4x256x256 tensor (x, y, z, mask)",
+                "the target window cut into the 256x256 tensor (x, y, z, mask; r, g, b with colour)",
                 Some(Edge::CAMERA),
                 Edge::TENSOR,
                 5_000,

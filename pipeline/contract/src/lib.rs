@@ -234,7 +234,7 @@ impl core::fmt::Debug for CropTensor {
 }
 
 impl CropTensor {
-    /// Copy another tensor into this one in place (no temporary on the stack: 1.1 MiB).
+    /// Copy another tensor into this one in place (no temporary on the stack: 1.8 MiB).
     pub fn copy_from(&mut self, other: &CropTensor) {
         self.grid_to_pixel = other.grid_to_pixel;
         self.intrinsics = other.intrinsics;
