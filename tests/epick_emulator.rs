@@ -79,7 +79,12 @@ fn a_stalled_line_times_out_and_bad_requests_are_refused_by_name() {
     let mut c = EpickClient::connect(&addr, 9, Duration::from_millis(100)).unwrap();
     c.activate(Duration::from_secs(2)).unwrap();
     emu.faults().stall_ms.store(300, Ordering::Relaxed);
-    std::thread::sleep(Duration::from_millis(20));
+    // The emulator takes the stall (resets the switch) before it answers anything else.
+    let t0 = Instant::now();
+    while emu.faults().stall_ms.load(Ordering::Relaxed) != 0 {
+        assert!(t0.elapsed() < Duration::from_secs(5), "stall never taken");
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let e = c.status().unwrap_err();
     assert!(matches!(e, EpickError::Timeout { function: 4, .. }), "{e}");
     assert_eq!(
