@@ -59,9 +59,12 @@ fn a_grip_seals_under_the_push_force_and_times_out_without_it() {
     assert_eq!(s.object, ObjectDetection::DetectedAtMaxVacuum, "{s:?}");
     assert!(s.pressure_kpa <= 41, "{s:?}");
     // The force may go: the vacuum holds the object.
+    // (Each status read is a round trip through the emulator's model step.)
     force.store(0f64.to_bits(), Ordering::Relaxed);
-    std::thread::sleep(Duration::from_millis(100));
-    assert!(c.status().unwrap().object.holds());
+    for _ in 0..50 {
+        let s = c.status().unwrap();
+        assert!(s.object.holds(), "{s:?}");
+    }
 
     // The object drops: the pressure rises and gOBJ reports it lost.
     emu.faults().drop_object.store(true, Ordering::Relaxed);
@@ -92,8 +95,8 @@ fn a_stalled_line_times_out_and_bad_requests_are_refused_by_name() {
         "EPick: no answer to function 4 within 100 ms"
     );
 
-    // A fresh connection (the old one is out of step) reads a register the gripper lacks.
-    std::thread::sleep(Duration::from_millis(400));
+    // A fresh connection (the old one is out of step) reads a register the gripper lacks;
+    // its answer comes once the stall is over (within the 2 s read timeout).
     let mut raw = std::net::TcpStream::connect(&addr).unwrap();
     let mut frame = [0u8; dynamo_epick::rtu::MAX_FRAME];
     let req = dynamo_epick::rtu::Request::ReadInputRegisters {
