@@ -17,7 +17,7 @@
 
 use dynamo_contract::{
     CameraFrame, CropTensor, GridToPixel, RejectReason, COLOUR_CHANNELS, GRID, GRID_CELLS,
-    TENSOR_CHANNELS, TENSOR_CHANNELS_RGB,
+    TENSOR_CHANNELS,
 };
 use dynamo_rt_config::{CropConfig, CropMode};
 
@@ -448,15 +448,11 @@ pub fn crop<D: DepthMetres>(
 
 /// The colour channels (DYNAMO-GRASP RGB): each cell's r, g, b in 0..1 from the RGB8 pixel
 /// nearest its grid-to-pixel centre, in channels 4..7 of `out` (after a crop: the mapping is
-/// the crop's), `out.colour = 1`; without `rgb` (a frame without colour) the channels are 0
-/// and `out.colour = 0`. `rgb` is aligned to depth, `width` x `height` pixels, 3 bytes each.
+/// the crop's), `out.colour = 1`; without `rgb` (a frame without colour) only `out.colour = 0`
+/// (the channels are left as they are: a depth-only pipeline does not clear 0.75 MiB a frame
+/// that nothing reads). `rgb` is aligned to depth, `width` x `height` pixels, 3 bytes each.
 pub fn fill_colour(rgb: Option<&[u8]>, width: usize, height: usize, out: &mut CropTensor) {
-    let (start, end) = (
-        TENSOR_CHANNELS * GRID_CELLS,
-        TENSOR_CHANNELS_RGB * GRID_CELLS,
-    );
     let Some(rgb) = rgb.filter(|c| c.len() >= width * height * 3 && width > 0 && height > 0) else {
-        out.data[start..end].fill(0.0);
         out.colour = 0;
         return;
     };
@@ -594,12 +590,11 @@ mod tests {
             assert_eq!(at(1, row, col), (v % 256) as f32 / 255.0);
             assert_eq!(at(2, row, col), 7.0 / 255.0);
         }
-        // No colour: zeroed and flagged off.
+        // No colour (or too short a plane): flagged off.
         fill_colour(None, w, h, &mut t);
         assert_eq!(t.colour, 0);
-        assert!(t.data[TENSOR_CHANNELS * GRID_CELLS..]
-            .iter()
-            .all(|v| *v == 0.0));
+        fill_colour(Some(&rgb[..10]), w, h, &mut t);
+        assert_eq!(t.colour, 0);
     }
     use super::*;
     use dynamo_contract::boxed_zeroed;

@@ -212,7 +212,8 @@ pub struct CropTensor {
     /// Crop mode code: 0 = original, 1 = metric.
     pub mode: u32,
     /// 1 when channels 4..7 hold the frame's colour (r, g, b in 0..1, sampled at each
-    /// cell's pixel), 0 when the frame had none (then they are 0).
+    /// cell's pixel), 0 when the frame had none (then they hold whatever the sample held before:
+    /// nothing reads them).
     pub colour: u32,
     /// `data[c * GRID_CELLS + row * GRID + col]`; channels x, y, z in metres (camera frame),
     /// mask in {0, 1}, then r, g, b. Cells without a valid surface have `valid = 0`. A
@@ -234,7 +235,8 @@ impl core::fmt::Debug for CropTensor {
 }
 
 impl CropTensor {
-    /// Copy another tensor into this one in place (no temporary on the stack: 1.8 MiB).
+    /// Copy another tensor into this one in place (no temporary on the stack): the colour
+    /// channels only when `other` has colour (1 MiB a frame without, 1.8 MiB with).
     pub fn copy_from(&mut self, other: &CropTensor) {
         self.grid_to_pixel = other.grid_to_pixel;
         self.intrinsics = other.intrinsics;
@@ -243,7 +245,13 @@ impl CropTensor {
         self.target_cells = other.target_cells;
         self.mode = other.mode;
         self.colour = other.colour;
-        self.data.copy_from_slice(&other.data);
+        let channels = if other.colour == 1 {
+            TENSOR_CHANNELS_RGB
+        } else {
+            TENSOR_CHANNELS
+        };
+        let n = channels * GRID_CELLS;
+        self.data[..n].copy_from_slice(&other.data[..n]);
         self.valid.copy_from_slice(&other.valid);
     }
 
@@ -597,6 +605,30 @@ pub fn boxed_zeroed<T: PlainData>() -> Box<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tensor_copy_carries_colour_only_when_there_is_some() {
+        let mut src: Box<CropTensor> = boxed_zeroed();
+        let mut dst: Box<CropTensor> = boxed_zeroed();
+        src.data
+            .iter_mut()
+            .enumerate()
+            .for_each(|(i, v)| *v = i as f32);
+        src.target_id = 3;
+        src.colour = 1;
+        dst.copy_from(&src);
+        assert_eq!((dst.colour, dst.target_id), (1, 3));
+        assert_eq!(dst.data[..], src.data[..]);
+        // Without colour: the depth channels and the flag; the colour channels are not read.
+        let mut depth_only: Box<CropTensor> = boxed_zeroed();
+        depth_only.copy_from(&src);
+        src.colour = 0;
+        src.data[0] = -1.0;
+        depth_only.copy_from(&src);
+        let n = TENSOR_CHANNELS * GRID_CELLS;
+        assert_eq!(depth_only.colour, 0);
+        assert_eq!(depth_only.data[..n], src.data[..n]);
+    }
     use core::mem::{offset_of, size_of};
 
     /// The byte layout external processes rely on (docs/contract.md). Changing it is a
