@@ -274,3 +274,101 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     assert_eq!(&std::fs::read(&png_path).unwrap()[1..4], b"PNG");
     let _ = std::fs::remove_dir_all(root);
 }
+
+#[test]
+fn angle_trials_label_the_best_approach_and_show_draws_the_predicted_one() {
+    let root = tmpdir("angles");
+    let sim = root.join("sim.toml");
+    std::fs::write(&sim, "[sim]\nangle_every = 6\nangle_tilt_deg = 15.0\n").unwrap();
+    let ds = root.join("ds");
+    gen(&ds, 1, 42, &["--sim", sim.to_str().unwrap()]);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
+    let e = &m["entries"][0];
+    let (shape, angle) =
+        dynamo_io::npy::read_npy_f32(&ds.join(e["angle"].as_str().unwrap())).unwrap();
+    assert_eq!(shape, [3, 256, 256]);
+    let (_, label) = dynamo_io::npy::read_npy_f32(&ds.join(e["label"].as_str().unwrap())).unwrap();
+    let grasps = e["grasps"].as_array().unwrap();
+    let cells = 256 * 256;
+    let (mut tried, mut tilted_best) = (0, 0);
+    for (k, g) in grasps.iter().enumerate() {
+        let cell =
+            g["cell"][0].as_u64().unwrap() as usize * 256 + g["cell"][1].as_u64().unwrap() as usize;
+        let score = g["score"].as_f64().unwrap() as f32;
+        assert_eq!(label[cell], score, "the label map keeps the normal's score");
+        let Some(trials) = g["angle_trials"].as_array() else {
+            assert_eq!(angle[cell], -100.0, "grasp {k}: no trials, no angle label");
+            continue;
+        };
+        tried += 1;
+        assert_eq!(trials.len(), 4, "four tilts beside the normal");
+        let tilt = 15f32.to_radians();
+        let mut best = (score, 0.0f32, 0.0f32);
+        for t in trials {
+            let (r, p) = (
+                t["roll_rad"].as_f64().unwrap() as f32,
+                t["pitch_rad"].as_f64().unwrap() as f32,
+            );
+            assert!(((r.abs() + p.abs()) - tilt).abs() < 1e-6, "{t}");
+            let s = t["score"].as_f64().unwrap() as f32;
+            if s > best.0 {
+                best = (s, r, p);
+            }
+        }
+        tilted_best += ((best.1, best.2) != (0.0, 0.0)) as usize;
+        assert_eq!(
+            (angle[cell], angle[cells + cell], angle[2 * cells + cell]),
+            best,
+            "grasp {k}: the best trial, the normal winning ties"
+        );
+    }
+    let expect = grasps.len().div_ceil(6);
+    assert_eq!(tried, expect, "every 6th of {} candidates", grasps.len());
+    println!("{tried} points tried at 5 angles, {tilted_best} best with a tilt");
+    let labelled = angle[..cells].iter().filter(|&&v| v != -100.0).count();
+    assert_eq!(labelled, tried);
+
+    // The shipped GRASP-OPT model's approach drawn and executed at a labelled point.
+    let g = &grasps[0];
+    let png = root.join("show.png");
+    let shown = run_ok(&[
+        "sim",
+        "show",
+        "--seed",
+        "42",
+        "--point",
+        &g["pixel"][0].to_string(),
+        &g["pixel"][1].to_string(),
+        "--approach",
+        "predicted",
+        "--set",
+        "infer.builtin_model=\"grasp-opt\"",
+        "--json",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    let j: serde_json::Value = serde_json::from_str(&shown).unwrap();
+    let tilt = j["approach_tilt_deg"].as_f64().unwrap();
+    match j["approach_fallback"].as_str() {
+        None => assert!(tilt > 0.0 && tilt <= 30.0, "{j}"),
+        Some(why) => assert!(tilt == 0.0 && ["spread", "tilt"].contains(&why), "{j}"),
+    }
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    // A one-map model has no angles to show.
+    let err = refused(&[
+        "sim",
+        "show",
+        "--seed",
+        "42",
+        "--point",
+        &g["pixel"][0].to_string(),
+        &g["pixel"][1].to_string(),
+        "--approach",
+        "predicted",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(err.contains("no roll and pitch maps"), "{err}");
+    let _ = std::fs::remove_dir_all(root);
+}

@@ -191,7 +191,7 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
     let cluster_t = time_n(iterations, 5, || {
         let i = k % tensors.len();
         k += 1;
-        black_box(step.run(&tensors[i], model_code, &maps[i], &mut cands));
+        black_box(step.run(&tensors[i], model_code, &maps[i], 1, &mut cands));
     });
     // DBSCAN on two inputs: the synthetic seal map with the most cells over the threshold (as
     // the cluster stage selects them), and a model-like map with two round high-affordance

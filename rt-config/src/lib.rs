@@ -450,15 +450,19 @@ pub enum BuiltinModel {
     /// DYNAMO-GRASP RGB (thesis 3.11): the shipped model's recipe on x, y, z, mask, r, g, b
     /// (needs `camera.colour = true`).
     DynamoGraspRgb,
+    /// GRASP-OPT (thesis chapter 5): affordance, roll and pitch maps from x, y, z, mask; the
+    /// cluster stage turns the approach by the predicted angles (`cluster.approach`).
+    GraspOpt,
 }
 
 impl BuiltinModel {
     /// Every built-in model.
-    pub const ALL: [BuiltinModel; 4] = [
+    pub const ALL: [BuiltinModel; 5] = [
         BuiltinModel::DynamoGrasp,
         BuiltinModel::DynamoGraspMsr,
         BuiltinModel::DynamoGraspNoPenalty,
         BuiltinModel::DynamoGraspRgb,
+        BuiltinModel::GraspOpt,
     ];
 
     /// Its name in configuration files.
@@ -468,6 +472,7 @@ impl BuiltinModel {
             BuiltinModel::DynamoGraspMsr => "dynamo-grasp-msr",
             BuiltinModel::DynamoGraspNoPenalty => "dynamo-grasp-no-penalty",
             BuiltinModel::DynamoGraspRgb => "dynamo-grasp-rgb",
+            BuiltinModel::GraspOpt => "grasp-opt",
         }
     }
 }
@@ -536,6 +541,26 @@ pub struct ClusterConfig {
     /// `best-first`: a cell closer than this (grid cells) to a better one already taken is
     /// skipped (7 cells = 8 mm in the 0.30 m window, the candidate grid's spacing).
     pub best_first_separation_cells: f32,
+    /// Where a candidate's approach v comes from: `predicted` takes it from a GRASP-OPT
+    /// model's roll and pitch maps where they are confident (below), `normal` always uses
+    /// minus the surface normal. Maps without angles (one-map scorers) always give the normal.
+    pub approach: ApproachSource,
+    /// `predicted`: the roll and pitch maps are confident at a cell when, over the target
+    /// cells of its 3x3 neighbourhood, each varies by at most this much, degrees ...
+    pub angle_spread_max_deg: f32,
+    /// ... and the predicted approach is at most this far from minus the normal, degrees;
+    /// otherwise the candidate falls back to the normal.
+    pub max_approach_tilt_deg: f32,
+}
+
+/// Where the cluster stage takes a candidate's approach direction from.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum ApproachSource {
+    /// Minus the surface normal fitted at the grasp point (DYNAMO-GRASP).
+    Normal,
+    /// The normal turned by the model's roll and pitch maps (GRASP-OPT), where confident.
+    Predicted,
 }
 
 /// How the cluster stage turns a map into ranked grasp cells.
@@ -560,6 +585,9 @@ impl Default for ClusterConfig {
             min_seal_score: 0.0,
             seal_selection: Selection::BestFirst,
             best_first_separation_cells: 7.0,
+            approach: ApproachSource::Predicted,
+            angle_spread_max_deg: 10.0,
+            max_approach_tilt_deg: 30.0,
         }
     }
 }
@@ -988,6 +1016,20 @@ impl Config {
                 "cluster.best_first_separation_cells",
                 k.best_first_separation_cells,
                 "must be in [0, 64] grid cells",
+            ));
+        }
+        if !(k.angle_spread_max_deg >= 0.0 && k.angle_spread_max_deg <= 90.0) {
+            return Err(invalid(
+                "cluster.angle_spread_max_deg",
+                k.angle_spread_max_deg,
+                "must be in [0, 90] degrees",
+            ));
+        }
+        if !(k.max_approach_tilt_deg >= 0.0 && k.max_approach_tilt_deg <= 60.0) {
+            return Err(invalid(
+                "cluster.max_approach_tilt_deg",
+                k.max_approach_tilt_deg,
+                "must be in [0, 60] degrees",
             ));
         }
         let r = &self.reach;

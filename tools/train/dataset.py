@@ -4,7 +4,8 @@ Everything is loaded into memory once (2000 scenes: 2.1 GB of inputs, 0.5 GB of 
 split by scene index: the last `val_fraction` of the indices are held out for validation.
 Augmentation (training only), as the original: smooth Gaussian-process-like noise on x, y,
 z (sigma drawn up to 3 mm, a 16x16 random field upsampled bilinearly), and a horizontal flip
-with its labels (x mirrored about the target's mean x).
+with its labels (x mirrored about the target's mean x; a GRASP-OPT pitch label changes sign,
+roll does not: mirroring x commutes with a turn about x and reverses one about y).
 """
 
 import json
@@ -20,8 +21,22 @@ UNLABELLED = -100.0
 LABELS = ("penalty", "no-penalty")
 
 
-def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty"):
-    """Inputs (N, C, 256, 256) float32, labels (N, 256, 256) float32, manifest entries.
+def grasp_opt_labels(label: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """GRASP-OPT's (3, 256, 256) targets from a scene's label map and angle map: the
+    affordance is the best trial's score where angle trials ran and the normal's elsewhere;
+    roll and pitch are labelled where a trial succeeded (score > 0), -100 elsewhere."""
+    y = np.full((3, 256, 256), UNLABELLED, np.float32)
+    tried = angle[0] != UNLABELLED
+    y[0] = np.where(tried, angle[0], label)
+    ok = tried & (angle[0] > 0)
+    y[1:3] = np.where(ok[None], angle[1:3], UNLABELLED)
+    return y
+
+
+def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", outputs: int = 1):
+    """Inputs (N, C, 256, 256) float32, labels (N, 256, 256) float32 (or (N, 3, 256, 256)
+    with `outputs` 3: GRASP-OPT's targets from the angle maps, [`grasp_opt_labels`]),
+    manifest entries.
 
     C is 4 (x, y, z, mask) or, for a dataset generated with `camera.colour = true`, 7 (and
     r, g, b in 0..1: DYNAMO-GRASP RGB); every scene of a dataset has the same C.
@@ -41,11 +56,17 @@ def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty"):
     channels = np.load(dataset_dir / entries[0]["input"], mmap_mode="r").shape[0] if n else 4
     if channels not in (4, 7):
         raise ValueError(f"{entries[0]['input']}: {channels} channels; expected 4 or 7")
+    if outputs == 3 and n and "angle" not in entries[0]:
+        raise ValueError(f"{dataset_dir}: no angle labels (generate with --sim tools/sim/grasp_opt.toml)")
     x = np.empty((n, channels, 256, 256), np.float32)
-    y = np.empty((n, 256, 256), np.float32)
+    y = np.empty((n, 256, 256) if outputs == 1 else (n, 3, 256, 256), np.float32)
     for i, e in enumerate(entries):
         xi = np.load(dataset_dir / e["input"])
         yi = np.load(dataset_dir / e["label"])
+        if outputs == 3:
+            x[i] = xi
+            y[i] = grasp_opt_labels(yi, np.load(dataset_dir / e["angle"]))
+            continue
         if xi.shape != (channels, 256, 256) or yi.shape != (256, 256):
             raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}; expected ({channels}, 256, 256)")
         x[i] = xi
@@ -99,5 +120,9 @@ def augment(
         mean_x = (xf[:, 0:1] * mask).sum(dim=(2, 3), keepdim=True) / mask.sum(dim=(2, 3), keepdim=True).clamp(min=1)
         xf[:, 0:1] = torch.where(valid[flip].flip(-1) > 0, 2 * mean_x - xf[:, 0:1], xf[:, 0:1])
         x[flip] = xf
-        y[flip] = torch.flip(y[flip], dims=[-1])
+        yf = torch.flip(y[flip], dims=[-1])
+        if yf.dim() == 4:  # GRASP-OPT: pitch changes sign under the mirror
+            pitch = yf[:, 2]
+            yf[:, 2] = torch.where(pitch != UNLABELLED, -pitch, pitch)
+        y[flip] = yf
     return x, y

@@ -30,7 +30,7 @@ def export(model: torch.nn.Module, out: Path) -> None:
         (dummy,),
         str(out),
         input_names=["xyzm" if channels == 4 else "xyzmrgb"],
-        output_names=["affordance"],
+        output_names=["affordance" if getattr(model, "outputs", 1) == 1 else "affordance_roll_pitch"],
         opset_version=OPSET,
         dynamo=False,
     )
@@ -55,10 +55,11 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=16)
     ap.add_argument("--weights", type=Path)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--outputs", type=int, default=1, choices=[1, 3], help="3: GRASP-OPT")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     torch.manual_seed(args.seed)
-    model = models.build(args.arch, args.width)
+    model = models.build(args.arch, args.width, outputs=args.outputs)
     if args.weights:
         model.load_state_dict(torch.load(args.weights, map_location="cpu"))
     model.eval()

@@ -1,7 +1,9 @@
 """Affordance networks: the DYNAMO-GRASP reference and the variant dynamo-rt ships.
 
 Both take the crop stage's tensor (N, 4, 256, 256: x, y, z in metres in the camera frame,
-target mask) and return (N, 1, 256, 256) grasp affordance in [0, 1].
+target mask) and return (N, 1, 256, 256) grasp affordance in [0, 1]; the fast network with
+``outputs=3`` is GRASP-OPT's (thesis chapter 5): affordance, then roll and pitch offsets
+from the normal approach in radians (within +-``ANGLE_RANGE_RAD``; dynamo_grasp::approach).
 
 - ``DynamoGraspLinformer``: the architecture the original repository trained (FACTS.md
   section 1): 16x16 patches, Linformer encoder (dim 128, depth 12, 8 heads, k = 64), CLS-token
@@ -21,6 +23,9 @@ import torch.nn.functional as F
 XY_SCALE_M = 0.1
 Z_CENTRE_M = 0.5
 Z_SCALE_M = 0.1
+# GRASP-OPT's roll and pitch outputs lie within +- this, radians (tanh-bounded; the labels'
+# tilt is 15 deg = 0.26 rad, the cluster stage accepts at most 30 deg).
+ANGLE_RANGE_RAD = 0.5
 
 
 def normalise(x: torch.Tensor) -> torch.Tensor:
@@ -44,10 +49,13 @@ def conv_bn(cin, cout, stride=1, dilation=1):
 class FastAffordanceNet(nn.Module):
     """Strided conv encoder, one skip, DepthToSpace decoder. ``width`` scales all channels."""
 
-    def __init__(self, width: int = 16, in_channels: int = 4):
+    def __init__(self, width: int = 16, in_channels: int = 4, outputs: int = 1):
         super().__init__()
+        if outputs not in (1, 3):
+            raise ValueError(f"outputs {outputs}: expected 1 (affordance) or 3 (and roll, pitch)")
         w = width
         self.in_channels = in_channels
+        self.outputs = outputs
         self.stem = conv_bn(in_channels, w, stride=2)  # 128
         self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
         self.enc2 = nn.Sequential(conv_bn(2 * w, 3 * w, stride=2), conv_bn(3 * w, 3 * w))  # 32
@@ -60,7 +68,7 @@ class FastAffordanceNet(nn.Module):
         self.up = nn.PixelShuffle(2)
         self.fuse = conv_bn(w + 3 * w, 3 * w)
         # 1/8 -> full: each feature predicts its 8x8 block.
-        self.head = nn.Conv2d(3 * w, 64, 1)
+        self.head = nn.Conv2d(3 * w, 64 * outputs, 1)
         self.to_full = nn.PixelShuffle(8)
 
     def forward(self, x):
@@ -73,7 +81,11 @@ class FastAffordanceNet(nn.Module):
         h = torch.cat([self.up(h), s8], dim=1)
         h = self.fuse(h)
         logits = self.to_full(self.head(h))
-        return torch.sigmoid(logits) * mask
+        if self.outputs == 1:
+            return torch.sigmoid(logits) * mask
+        affordance = torch.sigmoid(logits[:, 0:1]) * mask
+        angles = torch.tanh(logits[:, 1:3]) * ANGLE_RANGE_RAD * mask
+        return torch.cat([affordance, angles], dim=1)
 
 
 class LinformerSelfAttention(nn.Module):
@@ -155,13 +167,14 @@ class DynamoGraspLinformer(nn.Module):
         return torch.sigmoid(self.decoder(c.reshape(b, 1, 32, 32)))
 
 
-def build(name: str, width: int = 16, in_channels: int = 4) -> nn.Module:
-    """`in_channels` 4 (x, y, z, mask) or 7 (and r, g, b: DYNAMO-GRASP RGB; fast only)."""
+def build(name: str, width: int = 16, in_channels: int = 4, outputs: int = 1) -> nn.Module:
+    """`in_channels` 4 (x, y, z, mask) or 7 (and r, g, b: DYNAMO-GRASP RGB; fast only);
+    `outputs` 1 or 3 (GRASP-OPT; fast only)."""
     if name == "fast":
-        return FastAffordanceNet(width, in_channels)
+        return FastAffordanceNet(width, in_channels, outputs)
     if name == "reference":
-        if in_channels != 4:
-            raise ValueError("the reference network takes 4 channels")
+        if in_channels != 4 or outputs != 1:
+            raise ValueError("the reference network takes 4 channels and has one output")
         return DynamoGraspLinformer()
     raise ValueError(f"unknown architecture {name!r} (fast, reference)")
 

@@ -9,6 +9,12 @@ the MSE over every labelled pixel (0 = pure L_Ymax); `mse`, the plain MSE over e
 pixel (the thesis' "Dyn w/ MSR" ablation). Labels (`--labels`): `penalty`, the dataset's
 (a success scores 1 - p_move); `no-penalty`, every success 1 ("Dyn w/o PEN").
 
+GRASP-OPT (`--outputs 3`, a dataset generated with `--sim tools/sim/grasp_opt.toml`): the network
+also predicts roll and pitch offsets from the normal approach; the loss adds `--angle-weight`
+times the MSE (radians^2) over the cells whose best angle trial succeeded. Validation then
+also reports the angle accuracy on the held-out trials: the mean angle between the predicted
+approach and the best trial's, against the normal approach's.
+
 Seeds are fixed (`--seed`); PyTorch runs deterministically on the CPU. Data-parallel on
 several GPUs or hosts with torchrun (each rank trains on its share of every batch, gradients
 averaged; rank 0 validates and exports):
@@ -63,6 +69,62 @@ def mse_all(pred: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
     labelled = y != dataset.UNLABELLED
     err = ((p - torch.where(labelled, y, torch.zeros_like(y))) ** 2) * labelled
     return err.sum() / labelled.sum().clamp(min=1)
+
+
+def angle_mse(pred: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """MSE over the labelled cells of (B, 2, H, W) roll and pitch, radians^2."""
+    labelled = label != dataset.UNLABELLED
+    err = ((pred - torch.where(labelled, label, torch.zeros_like(label))) ** 2) * labelled
+    return err.sum() / labelled.sum().clamp(min=1)
+
+
+def tilted(v: np.ndarray, roll: float, pitch: float) -> np.ndarray:
+    """dynamo_grasp::approach::tilted: v turned by roll about x, then pitch about y."""
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    x, y, z = v[0], cr * v[1] - sr * v[2], sr * v[1] + cr * v[2]
+    out = np.array([cp * x + sp * z, y, -sp * x + cp * z])
+    return out / np.linalg.norm(out)
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
+
+
+def angle_accuracy(pred: np.ndarray, entries: list) -> dict:
+    """GRASP-OPT's angles on held-out trials. Over every point with angle trials whose best
+    trial succeeded: the mean angle from the predicted approach (the roll and pitch maps at
+    the cell applied to the normal approach) to the best trial's approach, beside the normal
+    approach's; over every point with trials: the mean score of the trial nearest the
+    predicted approach, beside the normal trial's and the best trial's."""
+    err_pred, err_normal, chosen, normal, best, tilted_best = [], [], [], [], [], 0
+    for p, e in zip(pred, entries):
+        for g in e["grasps"]:
+            trials = g.get("angle_trials")
+            if not trials:
+                continue
+            r, c = g["cell"]
+            v0 = np.asarray(g["approach_camera"], np.float64)
+            offsets = [(0.0, 0.0)] + [(t["roll_rad"], t["pitch_rad"]) for t in trials]
+            scores = [g["score"]] + [t["score"] for t in trials]
+            dirs = [tilted(v0, a, b) for a, b in offsets]
+            k = int(np.argmax(scores))  # first maximum: the normal wins ties, as the labels
+            v_pred = tilted(v0, float(p[1, r, c]), float(p[2, r, c]))
+            nearest = int(np.argmin([angle_deg(v_pred, d) for d in dirs]))
+            chosen.append(scores[nearest])
+            normal.append(scores[0])
+            best.append(scores[k])
+            if scores[k] > 0:
+                err_pred.append(angle_deg(v_pred, dirs[k]))
+                err_normal.append(angle_deg(dirs[0], dirs[k]))
+                tilted_best += k != 0
+    mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
+    return {
+        "points_with_trials": len(best), "points_with_a_success": len(err_pred),
+        "best_is_tilted": tilted_best,
+        "mean_error_deg_predicted": mean(err_pred), "mean_error_deg_normal": mean(err_normal),
+        "mean_score_nearest_trial_to_prediction": mean(chosen),
+        "mean_score_normal_trial": mean(normal), "mean_score_best_trial": mean(best),
+    }
 
 
 def pick_quality(pred: np.ndarray, label: np.ndarray) -> float:
@@ -122,6 +184,8 @@ def main() -> int:
     ap.add_argument("--all-weight", type=float, default=0.25)
     ap.add_argument("--loss", default="lymax", choices=["lymax", "mse"])
     ap.add_argument("--labels", default="penalty", choices=list(dataset.LABELS))
+    ap.add_argument("--outputs", type=int, default=1, choices=[1, 3], help="3: GRASP-OPT (angle maps)")
+    ap.add_argument("--angle-weight", type=float, default=1.0, help="GRASP-OPT: weight of the angle MSE")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (one GPU per torchrun rank)")
     ap.add_argument("--val-fraction", type=float, default=0.05)
     ap.add_argument("--limit", type=int, help="use only the first N scenes")
@@ -131,6 +195,8 @@ def main() -> int:
     ap.add_argument("--export", type=Path, help="also write the ONNX model here")
     ap.add_argument("--dynamo", type=Path, default=Path("target/release/dynamo"))
     args = ap.parse_args()
+    if args.outputs == 3 and (args.labels != "penalty" or args.arch != "fast"):
+        ap.error("--outputs 3 (GRASP-OPT) trains the fast network on the penalty labels")
 
     # torchrun sets these; a plain run is rank 0 of 1.
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -154,23 +220,30 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.time()
-    x, y, manifest, entries = dataset.load(args.data, args.limit, args.labels)
+    x, y, manifest, entries = dataset.load(args.data, args.limit, args.labels, args.outputs)
     tr, va = dataset.split(len(x), args.val_fraction)
     if lead:
         print(f"{len(x)} scenes ({len(tr)} train, {len(va)} val), labels {args.labels}, loss {args.loss}, "
               f"{world} rank(s), loaded in {time.time() - t0:.0f} s", flush=True)
 
-    model = models.build(args.arch, args.width, in_channels=x.shape[1]).to(device)
+    model = models.build(args.arch, args.width, in_channels=x.shape[1], outputs=args.outputs).to(device)
     net = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
         net = DistributedDataParallel(model, device_ids=[torch.device(device).index] if "cuda" in device else None)
 
-    def objective(pred, label):
+    def affordance_objective(pred, label):
         if args.loss == "mse":
             return mse_all(pred, label)
         return l_ymax(pred, label, args.top_k, args.all_weight)
+
+    def objective(pred, label):
+        if args.outputs == 1:
+            return affordance_objective(pred, label)
+        return affordance_objective(pred[:, 0:1], label[:, 0]) + args.angle_weight * angle_mse(
+            pred[:, 1:3], label[:, 1:3]
+        )
 
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.step, gamma=args.gamma)
@@ -201,13 +274,20 @@ def main() -> int:
         if not lead:
             continue
         pv = predict(model, x[va], device=device)
+        pa, ya = (pv, y[va]) if args.outputs == 1 else (pv[:, 0:1], y[va][:, 0])
         with torch.no_grad():
-            val_loss = float(l_ymax(torch.from_numpy(pv), yt[va], args.top_k, 0.0))
-        q = pick_quality(pv, y[va])
-        curve.append({"epoch": epoch + 1, "train_loss": total / max(batches, 1), "val_l_ymax": val_loss,
-                      "val_pick_quality": q, "epoch_s": time.time() - e0})
+            val_loss = float(l_ymax(torch.from_numpy(pa), torch.from_numpy(ya), args.top_k, 0.0))
+        q = pick_quality(pa, ya)
+        point = {"epoch": epoch + 1, "train_loss": total / max(batches, 1), "val_l_ymax": val_loss,
+                 "val_pick_quality": q, "epoch_s": time.time() - e0}
+        extra = ""
+        if args.outputs == 3:
+            with torch.no_grad():
+                point["val_angle_mse"] = float(angle_mse(torch.from_numpy(pv[:, 1:3]), torch.from_numpy(y[va][:, 1:3])))
+            extra = f" val angle MSE {point['val_angle_mse']:.4f} rad^2"
+        curve.append(point)
         print(f"epoch {epoch + 1}/{args.epochs} train {total / max(batches, 1):.4f} val L_Ymax {val_loss:.4f} "
-              f"val top-1 pick label {q:.3f} ({time.time() - e0:.0f} s)", flush=True)
+              f"val top-1 pick label {q:.3f}{extra} ({time.time() - e0:.0f} s)", flush=True)
     train_s = time.time() - train_start
     if world > 1:
         import torch.distributed as dist
@@ -240,6 +320,9 @@ def main() -> int:
         "val_pick_quality": {"model": curve[-1]["val_pick_quality"], "seal_best_cell": float(np.mean(seal_q)),
                               "oracle": float(np.mean(best)), "random_labelled": float(np.mean(mean))},
     }
+    if args.outputs == 3:
+        report["val_angle_accuracy"] = angle_accuracy(predict(model, x[va]), [entries[i] for i in va])
+        print("angle accuracy on held-out trials:", json.dumps(report["val_angle_accuracy"]), flush=True)
     if args.export:
         exporter.export(model, args.export)
         sample = x[va[: min(8, len(va))]]

@@ -2,13 +2,19 @@
 //! pick, in rank order: p = the cell's point (or the nearest valid target cell, when the pick
 //! falls on a hole), v = minus the surface normal fitted over the normal radius
 //! ([`crate::normals`]), and the seal score S_deform at p ([`crate::seal`]); picks without a
-//! surface or normal and candidates below `min_seal_score` are dropped, order kept.
+//! surface or normal and candidates below `min_seal_score` are dropped, order kept. With a
+//! GRASP-OPT model's roll and pitch maps and `cluster.approach = "predicted"`, v is minus
+//! the normal turned by the predicted angles where they are confident ([`crate::approach`]),
+//! and S_deform is measured along that v; each turned candidate is repeated with the normal
+//! approach after all others (while there is room), so the reach stage falls back to
+//! DYNAMO-GRASP's approach where a turned one cannot be executed.
 
+use crate::approach::{predicted_approach, AngleLimits};
 use crate::normals::normal_at;
-use crate::seal::{seal_score, SealParams};
+use crate::seal::{seal_score, seal_score_along, SealParams};
 use crate::selection::{selection_for, RankedPick, Selector};
 use dynamo_contract::{CropTensor, GraspCandidate, GRID, GRID_CELLS};
-use dynamo_rt_config::{ClusterConfig, InferConfig, ToolConfig};
+use dynamo_rt_config::{ApproachSource, ClusterConfig, InferConfig, ToolConfig};
 
 /// How far (cells) to look for a valid target cell when a candidate falls on a hole.
 const HOLE_SEARCH_CELLS: i32 = 6;
@@ -40,18 +46,35 @@ pub fn nearest_surface_cell(t: &CropTensor, row: usize, col: usize) -> Option<(u
     best.map(|(_, r, c)| (r, c))
 }
 
+/// A GRASP-OPT model's roll and pitch maps (radians, [`GRID_CELLS`] each) and when to trust
+/// them.
+#[derive(Clone, Copy)]
+pub struct AngleMaps<'a> {
+    /// Roll offsets from the normal approach.
+    pub roll: &'a [f32],
+    /// Pitch offsets from the normal approach.
+    pub pitch: &'a [f32],
+    /// Confidence limits.
+    pub limits: AngleLimits,
+}
+
 /// Turn ranked picks into candidates (p, v, seal score), dropping those without a surface or
-/// normal and those below the seal threshold. Returns the number written.
+/// normal and those below the seal threshold; v from `angles` where given and confident (and
+/// its seal score passes), else minus the normal, and the turned candidates once more with
+/// the normal at the end. Returns the number written.
 pub fn candidates_from_picks(
     t: &CropTensor,
     picks: &[RankedPick],
     cfg: &ClusterConfig,
     seal: &SealParams,
     normal_radius_m: f32,
+    angles: Option<&AngleMaps>,
     out: &mut [GraspCandidate],
 ) -> usize {
     let mut n = 0;
     let limit = cfg.max_candidates.min(out.len());
+    // Which of out[..64] carry a turned approach (the candidate edge holds 16).
+    let mut turned_mask = 0u64;
     for pick in picks {
         if n >= limit {
             break;
@@ -63,9 +86,20 @@ pub fn candidates_from_picks(
             continue;
         };
         let p = t.point(r * GRID + c);
-        let s = seal_score(t, p, normal, seal);
+        let normal_approach = [-normal[0], -normal[1], -normal[2]];
+        let turned = angles.and_then(|a| {
+            predicted_approach(t, a.roll, a.pitch, r, c, normal_approach, &a.limits).ok()
+        });
+        let along = turned
+            .map(|v| (v, seal_score_along(t, p, v, seal)))
+            .filter(|&(_, s)| s >= cfg.min_seal_score);
+        let (approach, s) =
+            along.unwrap_or_else(|| (normal_approach, seal_score(t, p, normal, seal)));
         if s < cfg.min_seal_score {
             continue;
+        }
+        if along.is_some() && n < 64 {
+            turned_mask |= 1 << n;
         }
         let (u, v) = t.grid_to_pixel.pixel(r as f32, c as f32);
         out[n] = GraspCandidate {
@@ -74,12 +108,34 @@ pub fn candidates_from_picks(
             cell_row: r as f32,
             cell_col: c as f32,
             point_m: p,
-            approach: [-normal[0], -normal[1], -normal[2]],
+            approach,
             score: pick.score,
             seal_score: s,
             cluster_size: pick.size,
             reserved: 0,
         };
+        n += 1;
+    }
+    let turned_count = n;
+    for i in 0..turned_count {
+        if n >= limit {
+            break;
+        }
+        if turned_mask & (1 << i) == 0 {
+            continue;
+        }
+        let mut c = out[i];
+        let (r, col) = (c.cell_row as usize, c.cell_col as usize);
+        let Some(normal) = normal_at(t, r, col, normal_radius_m) else {
+            continue;
+        };
+        let s = seal_score(t, c.point_m, normal, seal);
+        if s < cfg.min_seal_score {
+            continue;
+        }
+        c.approach = [-normal[0], -normal[1], -normal[2]];
+        c.seal_score = s;
+        out[n] = c;
         n += 1;
     }
     n
@@ -110,20 +166,42 @@ impl CandidateStep {
         self.cfg.max_candidates
     }
 
-    /// Rank the map of scorer `scorer` ([`crate::scorer::scorer_code`]) over tensor `t` and
-    /// write at most `min(max_candidates, out.len())` candidates; returns how many.
+    /// Rank the affordance map (the first of `map_count` maps in `maps`) of scorer `scorer`
+    /// ([`crate::scorer::scorer_code`]) over tensor `t` and write at most
+    /// `min(max_candidates, out.len())` candidates; returns how many. Three maps carry roll
+    /// and pitch (GRASP-OPT), used per `cluster.approach`.
     pub fn run(
         &mut self,
         t: &CropTensor,
         scorer: u32,
-        map: &[f32],
+        maps: &[f32],
+        map_count: u32,
         out: &mut [GraspCandidate],
     ) -> usize {
         let picks = self.selector.rank_with(
             selection_for(&self.cfg, scorer),
-            &map[..GRID_CELLS],
+            &maps[..GRID_CELLS],
             t.channel(3),
         );
-        candidates_from_picks(t, picks, &self.cfg, &self.seal, self.normal_radius_m, out)
+        let angles = (map_count >= 3
+            && maps.len() >= 3 * GRID_CELLS
+            && self.cfg.approach == ApproachSource::Predicted)
+            .then(|| AngleMaps {
+                roll: &maps[GRID_CELLS..2 * GRID_CELLS],
+                pitch: &maps[2 * GRID_CELLS..3 * GRID_CELLS],
+                limits: AngleLimits {
+                    spread_max_rad: self.cfg.angle_spread_max_deg.to_radians(),
+                    max_tilt_rad: self.cfg.max_approach_tilt_deg.to_radians(),
+                },
+            });
+        candidates_from_picks(
+            t,
+            picks,
+            &self.cfg,
+            &self.seal,
+            self.normal_radius_m,
+            angles.as_ref(),
+            out,
+        )
     }
 }

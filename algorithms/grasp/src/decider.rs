@@ -124,7 +124,8 @@ impl Decider {
         let n = self.candidates.run(
             &self.tensor,
             self.maps.scorer,
-            self.maps.affordance(),
+            &self.maps.maps,
+            self.maps.map_count,
             &mut self.ranked.candidates[..limit],
         );
         self.ranked.count = n as u32;
@@ -142,9 +143,13 @@ impl Decider {
         out: &mut [GraspCandidate],
     ) -> Result<usize, RejectReason> {
         self.scorer.score(t, &mut self.maps)?;
-        Ok(self
-            .candidates
-            .run(t, self.maps.scorer, self.maps.affordance(), out))
+        Ok(self.candidates.run(
+            t,
+            self.maps.scorer,
+            &self.maps.maps,
+            self.maps.map_count,
+            out,
+        ))
     }
 
     /// The tensor of the last [`Self::crop_and_rank`] or [`Self::decide`].

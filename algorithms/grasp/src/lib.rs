@@ -6,10 +6,12 @@
 //!   the tensor);
 //! - [`scorer`]: tensor -> affordance map (centroid, [`seal`] for the DexNet 3.0 stand-in,
 //!   [`onnx`] for the learned model);
-//! - [`selection`] ([`dbscan`]) and [`candidates`]: map -> ranked grasp candidates (p, v);
+//! - [`selection`] ([`dbscan`]) and [`candidates`]: map -> ranked grasp candidates (p, v;
+//!   [`approach`]: v turned by GRASP-OPT's roll and pitch maps);
 //! - [`planner`]: candidates -> the first one the UR arm can execute, with its motion;
 //! - [`decider`]: the four steps as one, for the stages, the tools and the simulator.
 
+pub mod approach;
 pub mod candidates;
 pub mod crop;
 pub mod dbscan;

@@ -35,6 +35,10 @@ pub fn builtin_model(m: BuiltinModel) -> (&'static [u8], &'static str) {
             include_bytes!("../../../models/dynamo_grasp_rgb.onnx"),
             "models/dynamo_grasp_rgb.onnx (built in)",
         ),
+        BuiltinModel::GraspOpt => (
+            include_bytes!("../../../models/grasp_opt.onnx"),
+            "models/grasp_opt.onnx (built in)",
+        ),
     }
 }
 

@@ -33,9 +33,13 @@ impl Stage for ClusterStage {
         let t = &input.tensor;
         out.joint_positions_rad = t.joint_positions_rad;
         out.target_id = t.target_id;
-        out.count =
-            self.step
-                .run(t, input.scorer, input.affordance(), &mut out.candidates) as u32;
+        out.count = self.step.run(
+            t,
+            input.scorer,
+            &input.maps,
+            input.map_count,
+            &mut out.candidates,
+        ) as u32;
         Ok(())
     }
 

@@ -85,6 +85,14 @@ pub struct SimConfig {
     pub seal_candidates: usize,
     /// Most candidates labelled per scene (grid thinned evenly above this).
     pub max_candidates: usize,
+    /// GRASP-OPT labels: every this-many-th candidate of a scene is also tried with its
+    /// approach turned by `angle_tilt_deg` each way in roll and pitch, and the best trial
+    /// becomes its angle label (`scenes/NNNNNN.angle.npy`); 0 tries none (the default: five
+    /// trials cost five attempts).
+    pub angle_every: usize,
+    /// The tilt of GRASP-OPT's angle trials, degrees (ours: 15 deg, within a bellows cup's
+    /// compliance; the thesis does not say how its angle labels were drawn).
+    pub angle_tilt_deg: f32,
 }
 
 impl Default for SimConfig {
@@ -120,6 +128,8 @@ impl Default for SimConfig {
             grid_spacing_m: 0.008,
             seal_candidates: 10,
             max_candidates: 160,
+            angle_every: 0,
+            angle_tilt_deg: 15.0,
         }
     }
 }
@@ -260,6 +270,13 @@ impl SimConfig {
                 key: "max_candidates",
                 value: "0".into(),
                 why: "must be >= 1",
+            });
+        }
+        if !(self.angle_tilt_deg > 0.0 && self.angle_tilt_deg <= 45.0) {
+            return Err(SimConfigError {
+                key: "angle_tilt_deg",
+                value: self.angle_tilt_deg.to_string(),
+                why: "must be in (0, 45] degrees",
             });
         }
         Ok(())

@@ -11,6 +11,9 @@
 //! - `scenes/NNNNNN.input.npy`: float32 4x256x256, the pipeline's crop tensor (x, y, z, mask);
 //! - `scenes/NNNNNN.label.npy`: float32 256x256, grasp score in [0, 1] at candidate cells,
 //!   -100 elsewhere;
+//! - `scenes/NNNNNN.angle.npy` (only with `sim.angle_every` > 0): float32 3x256x256, GRASP-OPT's
+//!   labels at the cells given angle trials: the best trial's score, its roll and its pitch
+//!   offset from the normal approach (radians), -100 elsewhere;
 //! - `manifest-III-of-KKK.json`: one per shard (parameters, and per scene the seed, objects,
 //!   target, and every grasp with its outcome and reason);
 //! - `manifest.json`: written by `dynamo sim merge OUT` once every shard is there.
@@ -18,7 +21,7 @@
 use crate::config::SimConfig;
 use crate::episode::{prepare, Episode};
 use crate::grasp::Outcome;
-use crate::label::{outcome_counts, refusal_counts, LabelledGrasp, Labeller};
+use crate::label::{outcome_counts, refusal_counts, LabelledGrasp, Labeller, ANGLE_LABEL_CHANNELS};
 use dynamo_contract::{GRID, GRID_CELLS, TENSOR_CHANNELS, TENSOR_CHANNELS_RGB};
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::planner::ReachPlanner;
@@ -111,6 +114,8 @@ struct SceneEntry<'a> {
     objects: Vec<ObjectEntry>,
     input: String,
     label: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    angle: Option<String>,
     labelled: usize,
     successes: usize,
     outcomes: serde_json::Map<String, Value>,
@@ -129,9 +134,69 @@ pub struct SceneRecord {
     pub outcomes: [u64; 8],
     /// Reach refusals by reason.
     pub refusals: BTreeMap<String, u64>,
+    /// GRASP-OPT's angle trials.
+    pub angles: AngleTally,
 }
 
-fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp], counts: &[u64; 8]) -> Value {
+/// What GRASP-OPT's angle trials found (`sim.angle_every` > 0).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AngleTally {
+    /// Points tried at every angle.
+    pub points: u64,
+    /// ... of which the normal approach succeeded ...
+    pub normal_successes: u64,
+    /// ... and at least one of the five trials succeeded ...
+    pub any_successes: u64,
+    /// ... and the best trial is a tilt (strictly better than the normal).
+    pub tilted_best: u64,
+    /// Outcomes of the tilted trials, [`Outcome::ALL`] order.
+    pub tilted_outcomes: [u64; 8],
+}
+
+impl AngleTally {
+    fn of(grasps: &[LabelledGrasp]) -> Self {
+        let mut t = Self::default();
+        for g in grasps.iter().filter(|g| !g.angle_trials.is_empty()) {
+            t.points += 1;
+            let normal_ok = g.result.outcome == Outcome::Success;
+            t.normal_successes += normal_ok as u64;
+            let tilt_ok = g.angle_trials.iter().any(|a| a.outcome == Outcome::Success);
+            t.any_successes += (normal_ok || tilt_ok) as u64;
+            let best_tilt = g
+                .angle_trials
+                .iter()
+                .map(|a| a.score)
+                .fold(f32::MIN, f32::max);
+            t.tilted_best += (best_tilt > g.result.score) as u64;
+            for a in &g.angle_trials {
+                let i = Outcome::ALL
+                    .iter()
+                    .position(|&o| o == a.outcome)
+                    .expect("listed");
+                t.tilted_outcomes[i] += 1;
+            }
+        }
+        t
+    }
+
+    fn add(&mut self, o: &Self) {
+        self.points += o.points;
+        self.normal_successes += o.normal_successes;
+        self.any_successes += o.any_successes;
+        self.tilted_best += o.tilted_best;
+        for (a, b) in self.tilted_outcomes.iter_mut().zip(o.tilted_outcomes) {
+            *a += b;
+        }
+    }
+}
+
+fn scene_entry(
+    index: usize,
+    ep: &Episode,
+    grasps: &[LabelledGrasp],
+    counts: &[u64; 8],
+    angles: bool,
+) -> Value {
     let objects = ep
         .settled
         .scene
@@ -173,6 +238,7 @@ fn scene_entry(index: usize, ep: &Episode, grasps: &[LabelledGrasp], counts: &[u
         objects,
         input: format!("scenes/{index:06}.input.npy"),
         label: format!("scenes/{index:06}.label.npy"),
+        angle: angles.then(|| format!("scenes/{index:06}.angle.npy")),
         labelled: grasps.len(),
         successes: counts[0] as usize,
         outcomes,
@@ -193,7 +259,7 @@ fn generate_scene_files(
 ) -> Result<SceneRecord, String> {
     let seed = plan.seed.wrapping_add(index as u64);
     let ep = prepare(cfg, sim, planner, scratch, seed).map_err(|e| e.to_string())?;
-    let (grasps, labels) = labeller.label(&ep, sim, planner);
+    let (grasps, labels, angles) = labeller.label(&ep, sim, planner);
     let dir = plan.out.join("scenes");
     let input = dir.join(format!("{index:06}.input.npy"));
     let label = dir.join(format!("{index:06}.label.npy"));
@@ -210,13 +276,19 @@ fn generate_scene_files(
     )
     .map_err(|e| e.to_string())?;
     write_npy_f32(&label, &[GRID as u64, GRID as u64], &labels).map_err(|e| e.to_string())?;
+    if let Some(angles) = &angles {
+        let path = dir.join(format!("{index:06}.angle.npy"));
+        let shape = [ANGLE_LABEL_CHANNELS as u64, GRID as u64, GRID as u64];
+        write_npy_f32(&path, &shape, angles).map_err(|e| e.to_string())?;
+    }
     let outcomes = outcome_counts(grasps.iter().map(|g| &g.result));
     Ok(SceneRecord {
         index,
-        entry: scene_entry(index, &ep, &grasps, &outcomes),
+        entry: scene_entry(index, &ep, &grasps, &outcomes, angles.is_some()),
         labelled: grasps.len(),
         outcomes,
         refusals: refusal_counts(grasps.iter().map(|g| &g.result)),
+        angles: AngleTally::of(&grasps),
     })
 }
 
@@ -234,6 +306,8 @@ pub struct GenSummary {
     pub outcomes: [u64; 8],
     /// Reach refusals by reason (`collision tool_body/floor`, `joint_limit`, ...).
     pub refusals: BTreeMap<String, u64>,
+    /// GRASP-OPT's angle trials.
+    pub angles: AngleTally,
 }
 
 /// Generate this process's shard with `plan.jobs` threads and write its manifest.
@@ -307,6 +381,7 @@ pub fn generate(
         for (k, n) in &r.refusals {
             *summary.refusals.entry(k.clone()).or_insert(0) += n;
         }
+        summary.angles.add(&r.angles);
     }
     let manifest = serde_json::json!({
         "format": FORMAT,

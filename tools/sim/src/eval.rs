@@ -28,7 +28,7 @@ use dynamo_contract::GraspCandidate;
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::planner::ReachPlanner;
 use dynamo_grasp::Decider;
-use dynamo_rt_config::{BuiltinModel, Config, Scorer as ScorerKind};
+use dynamo_rt_config::{ApproachSource, BuiltinModel, Config, Scorer as ScorerKind};
 use dynamo_vlm::{VlmConfig, VlmFrame, VlmSelector};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -49,14 +49,19 @@ pub enum Method {
     /// The thesis' VLM zero-shot method (chapter 4; `dynamo_vlm`), through its answer cache;
     /// needs [`EvalPlan::vlm`].
     Vlm,
+    /// The GRASP-OPT model's affordance map with the normal approach
+    /// (`cluster.approach = "normal"`): what its learnt angles add, on the same ranking.
+    GraspOptNormal,
 }
 
 /// The method names `--methods` takes, in the thesis' Table 3.4 order, then the VLM method.
-pub const METHOD_NAMES: [&str; 7] = [
+pub const METHOD_NAMES: [&str; 9] = [
     "model",
     "model-msr",
     "model-no-penalty",
     "model-rgb",
+    "grasp-opt",
+    "grasp-opt-normal",
     "seal",
     "centroid",
     "vlm",
@@ -75,6 +80,8 @@ impl Method {
                 scorer(ScorerKind::Model, Some(BuiltinModel::DynamoGraspNoPenalty))
             }
             "model-rgb" => scorer(ScorerKind::Model, Some(BuiltinModel::DynamoGraspRgb)),
+            "grasp-opt" => scorer(ScorerKind::Model, Some(BuiltinModel::GraspOpt)),
+            "grasp-opt-normal" => Ok(Self::GraspOptNormal),
             "vlm" => Ok(Self::Vlm),
             other => Err(format!(
                 "--methods: unknown method {other:?} (expected {})",
@@ -87,12 +94,14 @@ impl Method {
     pub fn name(&self) -> &'static str {
         match *self {
             Self::Vlm => "vlm",
+            Self::GraspOptNormal => "grasp-opt-normal",
             Self::Scorer { kind, builtin } => match (kind, builtin) {
                 (ScorerKind::Centroid, _) => "centroid",
                 (ScorerKind::Seal, _) => "seal",
                 (ScorerKind::Model, Some(BuiltinModel::DynamoGraspMsr)) => "model-msr",
                 (ScorerKind::Model, Some(BuiltinModel::DynamoGraspNoPenalty)) => "model-no-penalty",
                 (ScorerKind::Model, Some(BuiltinModel::DynamoGraspRgb)) => "model-rgb",
+                (ScorerKind::Model, Some(BuiltinModel::GraspOpt)) => "grasp-opt",
                 (ScorerKind::Model, _) => "model",
             },
         }
@@ -105,6 +114,8 @@ impl Method {
             "model-msr" => "Dyn w/ MSR (plain MSE loss)",
             "model-no-penalty" => "Dyn w/o PEN (labels without p_move)",
             "model-rgb" => "DYNAMO-GRASP RGB (x, y, z, mask, r, g, b)",
+            "grasp-opt" => "GRASP-OPT (affordance, roll, pitch; approach from the angles)",
+            "grasp-opt-normal" => "GRASP-OPT's affordance, approach = minus the normal",
             "seal" => "DexNet 3.0 stand-in: analytic seal x gravity wrench, not GQ-CNN 3.0",
             "vlm" => "VLM zero-shot (thesis ch. 4), three prompted rounds",
             _ => "Centroid",
@@ -236,18 +247,14 @@ fn method_states(cfg: &Config, plan: &EvalPlan) -> Result<Vec<MethodState>, Stri
     plan.methods
         .iter()
         .map(|m| match *m {
-            Method::Scorer { kind, builtin } => {
-                let mut cfg = cfg.clone();
-                cfg.infer.scorer = kind;
-                if let Some(b) = builtin {
-                    cfg.infer.builtin_model = b;
-                    cfg.infer.model_path.clear();
-                }
-                cfg.cluster.max_candidates = RANKED_CANDIDATES;
-                Ok(MethodState::Decider(Box::new(
-                    Decider::new(&cfg).map_err(|e| format!("method {}: {e}", m.name()))?,
-                )))
-            }
+            Method::Scorer { kind, builtin } => decider_state(cfg, m, kind, builtin, None),
+            Method::GraspOptNormal => decider_state(
+                cfg,
+                m,
+                ScorerKind::Model,
+                Some(BuiltinModel::GraspOpt),
+                Some(ApproachSource::Normal),
+            ),
             Method::Vlm => {
                 let vlm = plan
                     .vlm
@@ -259,6 +266,30 @@ fn method_states(cfg: &Config, plan: &EvalPlan) -> Result<Vec<MethodState>, Stri
             }
         })
         .collect()
+}
+
+/// The pipeline's decision chain for a scorer method: `builtin` replaces the configured
+/// model, `approach` the configured approach source.
+fn decider_state(
+    cfg: &Config,
+    m: &Method,
+    kind: ScorerKind,
+    builtin: Option<BuiltinModel>,
+    approach: Option<ApproachSource>,
+) -> Result<MethodState, String> {
+    let mut cfg = cfg.clone();
+    cfg.infer.scorer = kind;
+    if let Some(b) = builtin {
+        cfg.infer.builtin_model = b;
+        cfg.infer.model_path.clear();
+    }
+    if let Some(a) = approach {
+        cfg.cluster.approach = a;
+    }
+    cfg.cluster.max_candidates = RANKED_CANDIDATES;
+    Ok(MethodState::Decider(Box::new(
+        Decider::new(&cfg).map_err(|e| format!("method {}: {e}", m.name()))?,
+    )))
 }
 
 /// Candidates of one method on one episode, ranked (the decision's score and rank steps),

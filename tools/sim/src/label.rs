@@ -6,11 +6,19 @@
 //! scorer) at least one grid spacing apart. Each is checked for reachability with the reach
 //! stage's planner, then executed in physics. The label map is -100 (unlabelled) except at
 //! candidate cells, which hold the grasp score in [0, 1].
+//!
+//! GRASP-OPT's angle labels (`sim.angle_every` > 0): every `angle_every`-th candidate is
+//! tried again with its approach turned by `sim.angle_tilt_deg` each way about the camera's
+//! x axis (roll) and y axis (pitch) ([`dynamo_grasp::approach`]); the angle map holds, at
+//! those cells, the best trial's score, roll and pitch (the normal wins ties), and -100
+//! elsewhere. The label map keeps the normal approach's score, so a depth model trained on
+//! the same dataset learns what it always did.
 
 use crate::config::SimConfig;
-use crate::episode::{grasp_at_cell, reachable, CellGrasp, Episode};
+use crate::episode::{command_of, grasp_at_cell, reachable, CellGrasp, Episode};
 use crate::grasp::{execute, GraspResult, GraspRig, Outcome};
 use dynamo_contract::{GRID, GRID_CELLS};
+use dynamo_grasp::approach::{best_trial, tilted, trial_offsets};
 use dynamo_grasp::normals::NormalMap;
 use dynamo_grasp::planner::ReachPlanner;
 use dynamo_grasp::seal::{seal_map, SealParams};
@@ -46,10 +54,31 @@ pub struct LabelledGrasp {
     pub point_m: [f32; 3],
     /// Base-frame approach.
     pub approach: [f32; 3],
+    /// Camera-frame approach (minus the normal), what the roll and pitch offsets turn.
+    pub approach_camera: [f32; 3],
     /// The simulated attempt.
     #[serde(flatten)]
     pub result: GraspResult,
+    /// GRASP-OPT's tilted trials at this point (none unless `sim.angle_every` picked it).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub angle_trials: Vec<AngleTrial>,
 }
+
+/// One tilted attempt at a labelled point.
+#[derive(Debug, Clone, Serialize)]
+pub struct AngleTrial {
+    /// Roll offset from the normal approach, radians (about the camera's x axis).
+    pub roll_rad: f32,
+    /// Pitch offset, radians (about the camera's y axis).
+    pub pitch_rad: f32,
+    /// How it ended.
+    pub outcome: crate::grasp::Outcome,
+    /// Its label score.
+    pub score: f32,
+}
+
+/// Channels of the angle label map: the best trial's score, roll and pitch.
+pub const ANGLE_LABEL_CHANNELS: usize = 3;
 
 /// Scratch reused across scenes.
 pub struct Labeller {
@@ -137,18 +166,21 @@ impl Labeller {
         out
     }
 
-    /// Label an episode: every candidate executed; returns the grasps and the label map.
+    /// Label an episode: every candidate executed; returns the grasps, the label map and,
+    /// with `sim.angle_every` > 0, the angle label map ([`ANGLE_LABEL_CHANNELS`] x 256 x 256).
     pub fn label(
         &mut self,
         ep: &Episode,
         sim: &SimConfig,
         planner: &mut ReachPlanner,
-    ) -> (Vec<LabelledGrasp>, Vec<f32>) {
+    ) -> (Vec<LabelledGrasp>, Vec<f32>, Option<Vec<f32>>) {
         let cands = self.candidates(ep, sim);
         let mut labels = vec![UNLABELLED; GRID_CELLS];
+        let mut angles =
+            (sim.angle_every > 0).then(|| vec![UNLABELLED; ANGLE_LABEL_CHANNELS * GRID_CELLS]);
         let mut grasps = Vec::with_capacity(cands.len());
         let target = ep.frame.target_id as u8;
-        for (cell, source, seal_score) in cands {
+        for (k, (cell, source, seal_score)) in cands.into_iter().enumerate() {
             let Some(g) = grasp_at_cell(ep, cell, self.normal_radius_m, seal_score) else {
                 continue;
             };
@@ -163,6 +195,21 @@ impl Labeller {
                 false,
             );
             labels[cell] = result.score;
+            let mut angle_trials = Vec::new();
+            if let Some(map) = angles.as_mut().filter(|_| k % sim.angle_every == 0) {
+                angle_trials = self.angle_trials(ep, &g, sim, planner, target);
+                let scores: Vec<f32> = std::iter::once(result.score)
+                    .chain(angle_trials.iter().map(|a| a.score))
+                    .collect();
+                let best = best_trial(&scores).expect("the normal trial is there");
+                let (roll, pitch) = match best {
+                    0 => (0.0, 0.0),
+                    i => (angle_trials[i - 1].roll_rad, angle_trials[i - 1].pitch_rad),
+                };
+                map[cell] = scores[best];
+                map[GRID_CELLS + cell] = roll;
+                map[2 * GRID_CELLS + cell] = pitch;
+            }
             grasps.push(LabelledGrasp {
                 cell: [(cell / GRID) as u16, (cell % GRID) as u16],
                 pixel: [g.candidate.pixel_u, g.candidate.pixel_v],
@@ -170,10 +217,46 @@ impl Labeller {
                 seal_score,
                 point_m: g.command.point_m.to_array(),
                 approach: g.command.approach.to_array(),
+                approach_camera: g.candidate.approach,
                 result,
+                angle_trials,
             });
         }
-        (grasps, labels)
+        (grasps, labels, angles)
+    }
+
+    /// The tilted trials at one point (the normal's own attempt is the label's), each with
+    /// its own noise seed.
+    fn angle_trials(
+        &self,
+        ep: &Episode,
+        g: &CellGrasp,
+        sim: &SimConfig,
+        planner: &mut ReachPlanner,
+        target: u8,
+    ) -> Vec<AngleTrial> {
+        trial_offsets(sim.angle_tilt_deg.to_radians())
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(j, &(roll_rad, pitch_rad))| {
+                let mut candidate = g.candidate;
+                candidate.approach = tilted(g.candidate.approach, roll_rad, pitch_rad);
+                let trial = CellGrasp {
+                    cell: g.cell,
+                    candidate,
+                    command: command_of(ep, &candidate),
+                };
+                let seed = attempt_seed(ep.scene_seed, g.cell as u64 + ((j as u64) << 20));
+                let r = attempt(ep, &trial, sim, &self.rig, planner, target, seed, false);
+                AngleTrial {
+                    roll_rad,
+                    pitch_rad,
+                    outcome: r.outcome,
+                    score: r.score,
+                }
+            })
+            .collect()
     }
 }
 

@@ -6,27 +6,46 @@
 //! The first view also draws the tool chain (cup, rod, EPick body) and the arm's wrist and
 //! forearm at the joints the reach stage checked last: the grasp pose of a planned attempt,
 //! or where it stopped for a refusal, with the link that hit the pod in red and named in the
-//! title.
+//! title. The first view also draws the approach as the sideways part of the tool axis from
+//! the grasp pixel: minus the surface normal in white and, with `--approach predicted`, the
+//! direction a GRASP-OPT model's roll and pitch maps turn it to in green (the attempt then
+//! executes that one).
 
 use crate::config::SimConfig;
-use crate::episode::{grasp_at_cell, prepare, Episode};
+use crate::episode::{command_of, grasp_at_cell, prepare, Episode};
 use crate::grasp::{GraspResult, TraceSample};
 use crate::label::{attempt, attempt_seed};
 use crate::raster::{Canvas, Rgb, BLACK, GREY, PALETTE};
 use crate::world::rotation_to_scene;
-use dynamo_contract::GRID;
+use dynamo_contract::{GRID, GRID_CELLS};
 use dynamo_geometry::collision::LinkShape;
+use dynamo_grasp::approach::{angle_between_rad, predicted_approach, AngleLimits, NormalFallback};
 use dynamo_grasp::candidates::nearest_surface_cell;
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::planner::ReachPlanner;
 use dynamo_grasp::planner::{ArmLink, LinkShapes};
+use dynamo_grasp::Decider;
 use dynamo_rt_config::Config;
 use dynamo_synthetic::camera_model;
 use dynamo_synthetic::scene::{render, CameraModel, Noise, Scene};
 use std::path::Path;
 
+/// Scale of the drawn approach lines: pixels per unit of the tool axis's component across the
+/// camera's view (a tool axis 10 deg off the optical axis draws about 52 px).
+const APPROACH_PX_PER_UNIT: f32 = 300.0;
+
 /// Panel size of each camera view, pixels.
 const PANEL: (usize, usize) = (320, 240);
+
+/// Which approach `show` executes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ShowApproach {
+    /// Minus the surface normal (what the labels use).
+    Normal,
+    /// The configured model's roll and pitch maps at the cell, as the cluster stage applies
+    /// them (GRASP-OPT); where they are not confident, the normal.
+    Predicted,
+}
 
 /// What `show` produced.
 pub struct ShowResult {
@@ -36,6 +55,10 @@ pub struct ShowResult {
     pub cell: (usize, usize),
     /// Scene seed drawn.
     pub scene_seed: u64,
+    /// The angle between the executed approach and minus the normal, degrees.
+    pub approach_tilt_deg: f32,
+    /// Why the predicted approach was not used (`spread`, `tilt`), if it was not.
+    pub approach_fallback: Option<&'static str>,
 }
 
 fn scene_at(ep: &Episode, s: &TraceSample) -> Scene {
@@ -64,6 +87,7 @@ pub fn show(
     sim: &SimConfig,
     seed: u64,
     pixel: (f32, f32),
+    approach: ShowApproach,
     out: &Path,
 ) -> Result<ShowResult, String> {
     let mut planner = ReachPlanner::new(cfg);
@@ -97,8 +121,20 @@ pub fn show(
         )
     })?;
     let normal_radius = cfg.infer.normal_radius_m as f32;
-    let g = grasp_at_cell(&ep, r * GRID + c, normal_radius, 0.0)
+    let mut g = grasp_at_cell(&ep, r * GRID + c, normal_radius, 0.0)
         .ok_or_else(|| format!("--point {} {}: no surface normal there", pixel.0, pixel.1))?;
+    let normal_approach = g.candidate.approach;
+    let mut approach_fallback = None;
+    if approach == ShowApproach::Predicted {
+        match predicted_at(cfg, &ep, r, c, normal_approach)? {
+            Ok(v) => {
+                g.candidate.approach = v;
+                g.command = command_of(&ep, &g.candidate);
+            }
+            Err(why) => approach_fallback = Some(why),
+        }
+    }
+    let approach_tilt_deg = angle_between_rad(g.candidate.approach, normal_approach).to_degrees();
     let target = ep.frame.target_id as u8;
     let rig = crate::grasp::GraspRig::from_config(cfg);
     let result = attempt(
@@ -113,12 +149,77 @@ pub fn show(
     );
     let joints = planner.last_joints();
     let links = joints.map(|q| planner.link_shapes(&q));
-    draw(cfg, &ep, &g.candidate, &result, links.as_ref(), out)?;
+    let arrows = Approaches {
+        normal: normal_approach,
+        executed: g.candidate.approach,
+        predicted: approach == ShowApproach::Predicted,
+        fallback: approach_fallback,
+        tilt_deg: approach_tilt_deg,
+    };
+    draw(
+        cfg,
+        &ep,
+        &g.candidate,
+        &result,
+        links.as_ref(),
+        &arrows,
+        out,
+    )?;
     Ok(ShowResult {
         result,
         cell: (r, c),
         scene_seed: ep.scene_seed,
+        approach_tilt_deg,
+        approach_fallback,
     })
+}
+
+/// The configured model's approach at cell (r, c), as the cluster stage takes it: `Ok(Ok(v))`
+/// when its angle maps are confident there, `Ok(Err(why))` when it falls back to the normal.
+fn predicted_at(
+    cfg: &Config,
+    ep: &Episode,
+    r: usize,
+    c: usize,
+    normal_approach: [f32; 3],
+) -> Result<Result<[f32; 3], &'static str>, String> {
+    let mut decider = Decider::new(cfg).map_err(|e| e.to_string())?;
+    let mut ranked = [dynamo_contract::GraspCandidate::default(); 1];
+    decider
+        .rank_tensor(&ep.tensor, &mut ranked)
+        .map_err(|e| format!("--approach predicted: the scorer rejected the frame: {e:?}"))?;
+    let maps = decider.maps();
+    if maps.map_count < 3 {
+        return Err(format!(
+            "--approach predicted: the scorer ({:?}, model {}) gives no roll and pitch maps; \
+             use a GRASP-OPT model (--set infer.scorer=\"model\" --set infer.builtin_model=\"grasp-opt\")",
+            cfg.infer.scorer,
+            cfg.infer.builtin_model.name()
+        ));
+    }
+    let limits = AngleLimits {
+        spread_max_rad: cfg.cluster.angle_spread_max_deg.to_radians(),
+        max_tilt_rad: cfg.cluster.max_approach_tilt_deg.to_radians(),
+    };
+    let roll = &maps.maps[GRID_CELLS..2 * GRID_CELLS];
+    let pitch = &maps.maps[2 * GRID_CELLS..3 * GRID_CELLS];
+    Ok(
+        predicted_approach(&ep.tensor, roll, pitch, r, c, normal_approach, &limits).map_err(
+            |why| match why {
+                NormalFallback::Spread => "spread",
+                NormalFallback::Tilt => "tilt",
+            },
+        ),
+    )
+}
+
+/// The approach directions drawn in the first view (camera frame).
+struct Approaches {
+    normal: [f32; 3],
+    executed: [f32; 3],
+    predicted: bool,
+    fallback: Option<&'static str>,
+    tilt_deg: f32,
 }
 
 /// Project a base-frame point into the (base-frame) camera's image.
@@ -179,6 +280,7 @@ fn draw(
     cand: &dynamo_contract::GraspCandidate,
     result: &GraspResult,
     links: Option<&LinkShapes>,
+    arrows: &Approaches,
     out: &Path,
 ) -> Result<(), String> {
     let cam_base = camera_model(cfg, &ep.frame.joints_rad);
@@ -212,6 +314,17 @@ fn draw(
         _ => String::new(),
     };
     canvas.text(8, 24, &detail, [180, 0, 0], 1);
+    let approach_note = match (arrows.predicted, arrows.fallback) {
+        (false, _) => "approach: minus the normal (white)".to_string(),
+        (true, None) => format!(
+            "approach: predicted (green), {:.1} deg from the normal (white)",
+            arrows.tilt_deg
+        ),
+        (true, Some(why)) => {
+            format!("approach: the normal (white); predicted not confident: {why}")
+        }
+    };
+    canvas.text((width / 2) as i64, 24, &approach_note, [0, 110, 0], 1);
     // Moments: first contact, thirds, last step (or the observation when no physics ran).
     let samples: Vec<Option<&TraceSample>> = if result.trace.is_empty() {
         vec![None]
@@ -300,6 +413,22 @@ fn draw(
                     draw_link(&mut canvas, &cam_base, shape, to_panel, colour);
                 }
                 canvas.clip = None;
+            }
+            // The camera looks nearly along the approach, so a 3D line along it would
+            // project to a dot: draw the tool axis's sideways part instead, from the grasp
+            // pixel, APPROACH_PX_PER_UNIT pixels per unit of it.
+            let mut draw_approach = |dir: [f32; 3], colour: Rgb| {
+                let (mx, my) = (px + cu - ox, header as i64 + cv - oy);
+                let (ex, ey) = (
+                    mx - (dir[0] * APPROACH_PX_PER_UNIT) as i64,
+                    my - (dir[1] * APPROACH_PX_PER_UNIT) as i64,
+                );
+                canvas.line(mx, my, ex, ey, BLACK, 4);
+                canvas.line(mx, my, ex, ey, colour, 2);
+            };
+            draw_approach(arrows.normal, [255, 255, 255]);
+            if arrows.predicted && arrows.fallback.is_none() {
+                draw_approach(arrows.executed, [0, 220, 0]);
             }
         }
         // Grasp pixel.

@@ -363,6 +363,7 @@ impl VlmSelector {
             &self.geometry,
             &self.seal_params,
             self.normal_radius_m,
+            None,
             &mut out,
         );
         (n == 1).then_some(out[0])

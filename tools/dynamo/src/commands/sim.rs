@@ -117,6 +117,11 @@ pub struct ShowArgs {
     /// Print the attempt as JSON.
     #[arg(long)]
     json: bool,
+    /// The approach executed and drawn: `normal` (minus the surface normal, as the labels) or
+    /// `predicted` (the configured GRASP-OPT model's roll and pitch at the point, as the
+    /// cluster stage applies them; e.g. with `--set infer.builtin_model="grasp-opt"`).
+    #[arg(long, default_value = "normal", value_parser = ["normal", "predicted"])]
+    approach: String,
     #[command(flatten)]
     config: ConfigArgs,
     #[command(flatten)]
@@ -135,7 +140,9 @@ pub struct EvalArgs {
     /// Methods, comma-separated: model (DYNAMO-GRASP), model-msr, model-no-penalty (the
     /// thesis' ablations, built in), model-rgb (DYNAMO-GRASP RGB, built in; turns
     /// camera.colour on, which leaves the other methods' scenes and results as they are),
-    /// seal (the DexNet 3.0 stand-in), centroid.
+    /// grasp-opt (GRASP-OPT, built in: approach from its roll and pitch maps),
+    /// grasp-opt-normal (its affordance with the normal approach), seal (the DexNet 3.0
+    /// stand-in), centroid, vlm.
     #[arg(long, default_value = "model,model-msr,model-no-penalty,seal,centroid")]
     methods: String,
     /// First held-out seed (scene i: seed + i).
@@ -342,6 +349,17 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
         let line: Vec<String> = by_count.iter().map(|(k, n)| format!("{k} {n}")).collect();
         println!("reach refusals (status, link/wall): {}", line.join(", "));
     }
+    let t = &summary.angles;
+    if t.points > 0 {
+        println!(
+            "angle trials: {} points x 4 tilts; the normal succeeded at {}, some trial at {}, a tilt did strictly better at {}; tilted trials: {}",
+            t.points,
+            t.normal_successes,
+            t.any_successes,
+            t.tilted_best,
+            outcome_line(&t.tilted_outcomes)
+        );
+    }
     println!("wrote {}", a.out.join(shard.manifest_name()).display());
     if shard.count == 1 {
         let (n, g) = dataset::merge(&a.out).map_err(anyhow::Error::msg)?;
@@ -356,8 +374,27 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
 fn show(a: ShowArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config)?;
     let sim = a.sim.load()?;
-    let r = dynamo_sim::show::show(&cfg, &sim, a.seed, (a.point[0], a.point[1]), &a.out)
-        .map_err(anyhow::Error::msg)?;
+    let approach = if a.approach == "predicted" {
+        dynamo_sim::show::ShowApproach::Predicted
+    } else {
+        dynamo_sim::show::ShowApproach::Normal
+    };
+    let r = dynamo_sim::show::show(
+        &cfg,
+        &sim,
+        a.seed,
+        (a.point[0], a.point[1]),
+        approach,
+        &a.out,
+    )
+    // The simulator names the argument it refuses first (`--point ...`, `--approach ...`).
+    .map_err(|e| -> anyhow::Error {
+        if e.starts_with("--") {
+            BadInput(e).into()
+        } else {
+            anyhow::Error::msg(e)
+        }
+    })?;
     if a.json {
         println!(
             "{}",
@@ -367,6 +404,8 @@ fn show(a: ShowArgs) -> Result<ExitCode> {
                 "cell": [r.cell.0, r.cell.1],
                 "result": r.result,
                 "steps_traced": r.result.trace.len(),
+                "approach_tilt_deg": r.approach_tilt_deg,
+                "approach_fallback": r.approach_fallback,
                 "out": a.out,
             }))?
         );
