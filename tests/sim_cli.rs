@@ -332,22 +332,18 @@ fn angle_trials_label_the_best_approach_and_show_draws_the_predicted_one() {
     // The shipped GRASP-OPT model's approach drawn and executed at a labelled point.
     let g = &grasps[0];
     let png = root.join("show.png");
-    let shown = run_ok(&[
-        "sim",
-        "show",
-        "--seed",
-        "42",
-        "--point",
-        &g["pixel"][0].to_string(),
-        &g["pixel"][1].to_string(),
-        "--approach",
-        "predicted",
-        "--set",
-        "infer.builtin_model=\"grasp-opt\"",
-        "--json",
-        "--out",
-        png.to_str().unwrap(),
-    ]);
+    let (u, v) = (g["pixel"][0].to_string(), g["pixel"][1].to_string());
+    let show_predicted = |extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = ["sim", "show", "--seed", "42", "--point", &u, &v]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        a.extend(["--approach", "predicted", "--out", png.to_str().unwrap()].map(String::from));
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let args = show_predicted(&["--set", "infer.builtin_model=\"grasp-opt\"", "--json"]);
+    let shown = run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let j: serde_json::Value = serde_json::from_str(&shown).unwrap();
     let tilt = j["approach_tilt_deg"].as_f64().unwrap();
     match j["approach_fallback"].as_str() {
@@ -356,19 +352,8 @@ fn angle_trials_label_the_best_approach_and_show_draws_the_predicted_one() {
     }
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
     // A one-map model has no angles to show.
-    let err = refused(&[
-        "sim",
-        "show",
-        "--seed",
-        "42",
-        "--point",
-        &g["pixel"][0].to_string(),
-        &g["pixel"][1].to_string(),
-        "--approach",
-        "predicted",
-        "--out",
-        png.to_str().unwrap(),
-    ]);
+    let args = show_predicted(&[]);
+    let err = refused(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(err.contains("no roll and pitch maps"), "{err}");
     let _ = std::fs::remove_dir_all(root);
 }
