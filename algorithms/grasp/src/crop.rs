@@ -564,6 +564,8 @@ impl CropStep {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use dynamo_contract::boxed_zeroed;
 
     #[test]
     fn colour_channels_sample_each_cells_pixel() {
@@ -596,8 +598,6 @@ mod tests {
         fill_colour(Some(&rgb[..10]), w, h, &mut t);
         assert_eq!(t.colour, 0);
     }
-    use super::*;
-    use dynamo_contract::boxed_zeroed;
 
     /// A 640x480 frame: background wall at 0.9 m, a target box (id 7) at 0.5-0.56 m with a
     /// depth ramp, a hole of invalid pixels and some dropout.
