@@ -181,3 +181,92 @@ pub fn infer_bench(
     }
     Ok(StageBench { timings, ratios })
 }
+
+/// One row of [`infer_profile`]: time per run in one node, or summed over an operator kind.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ProfileRow {
+    /// The node's name, or the operator kind for the summary rows.
+    pub what: String,
+    /// tract's operator.
+    pub op: String,
+    /// Median microseconds per run.
+    pub p50_us: f64,
+    /// Share of the summed medians.
+    pub share: f64,
+}
+
+/// Where tract's time goes in one model at 1 thread: per operator kind (summed over its
+/// nodes), then the slowest `top` nodes, on the same crop tensor as [`infer_bench`].
+pub fn infer_profile(
+    cfg: &Config,
+    model: &BenchModel,
+    runs: usize,
+    top: usize,
+) -> Result<(Vec<ProfileRow>, Vec<ProfileRow>), String> {
+    let t = crop_tensor(cfg);
+    let mut m = OnnxModel::from_bytes(&model.bytes, &model.path, 1).map_err(|e| e.to_string())?;
+    let nodes = m.profile(&t, runs)?;
+    let total: f64 = nodes.iter().map(|n| n.p50_us).sum::<f64>().max(1e-9);
+    let mut by_op: std::collections::BTreeMap<String, (usize, f64)> = Default::default();
+    for n in &nodes {
+        let e = by_op.entry(n.op.clone()).or_default();
+        e.0 += 1;
+        e.1 += n.p50_us;
+    }
+    let mut ops: Vec<ProfileRow> = by_op
+        .into_iter()
+        .map(|(op, (count, us))| ProfileRow {
+            what: format!("{count} node(s)"),
+            op,
+            p50_us: us,
+            share: us / total,
+        })
+        .collect();
+    ops.sort_by(|a, b| b.p50_us.total_cmp(&a.p50_us));
+    let mut slow: Vec<ProfileRow> = nodes
+        .iter()
+        .map(|n| ProfileRow {
+            what: n.node.clone(),
+            op: n.op.clone(),
+            p50_us: n.p50_us,
+            share: n.p50_us / total,
+        })
+        .collect();
+    slow.sort_by(|a, b| b.p50_us.total_cmp(&a.p50_us));
+    slow.truncate(top);
+    Ok((ops, slow))
+}
+
+/// [`infer_profile`]'s two tables for a terminal.
+pub fn profile_table(model: &str, ops: &[ProfileRow], slow: &[ProfileRow]) -> String {
+    let total: f64 = ops.iter().map(|r| r.p50_us).sum();
+    let mut s =
+        format!("tract profile of {model} at 1 thread: {total:.0} us per run summed over nodes\n");
+    s.push_str(&format!(
+        "{:<24} {:<44} {:>9} {:>6}\n",
+        "op", "nodes", "p50_us", "share"
+    ));
+    for r in ops {
+        s.push_str(&format!(
+            "{:<24} {:<44} {:>9.1} {:>5.1}%\n",
+            r.op,
+            r.what,
+            r.p50_us,
+            100.0 * r.share
+        ));
+    }
+    s.push_str(&format!(
+        "slowest nodes\n{:<24} {:<44} {:>9} {:>6}\n",
+        "op", "node", "p50_us", "share"
+    ));
+    for r in slow {
+        s.push_str(&format!(
+            "{:<24} {:<44} {:>9.1} {:>5.1}%\n",
+            r.op,
+            r.what,
+            r.p50_us,
+            100.0 * r.share
+        ));
+    }
+    s
+}

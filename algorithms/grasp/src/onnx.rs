@@ -247,6 +247,67 @@ impl OnnxModel {
     }
 }
 
+/// Time spent in one node of the optimised plan over profiled runs ([`OnnxModel::profile`]).
+#[derive(Debug, Clone)]
+pub struct NodeProfile {
+    /// The node's name (from the ONNX graph, with tract's suffixes for what it split off).
+    pub node: String,
+    /// tract's operator after optimisation (e.g. `Conv`, `OptMatMul`, `OptAdd`).
+    pub op: String,
+    /// Median time per run, microseconds.
+    pub p50_us: f64,
+}
+
+impl OnnxModel {
+    /// Run the plan `runs` times on `t`, timing every node: per node of the optimised plan, the
+    /// median time per run, in plan order. For `dynamo bench infer --profile`: where tract's
+    /// time goes.
+    pub fn profile(&mut self, t: &CropTensor, runs: usize) -> Result<Vec<NodeProfile>, String> {
+        let c = self.channels;
+        let input = Tensor::from_shape::<f32>(&[1, c, GRID, GRID], &t.data[..c * GRID_CELLS])
+            .map_err(|e| e.to_string())?;
+        let nodes = self.state.plan().model().nodes().len();
+        let mut per_node_ns = vec![Vec::with_capacity(runs); nodes];
+        let mut order = Vec::with_capacity(nodes);
+        let mut names = vec![(String::new(), String::new()); nodes];
+        for run in 0..runs.max(1) {
+            let (state, exec) = (&mut self.state, self.executor.clone());
+            let mut times = vec![0u64; nodes];
+            multithread_tract_scope(exec, || {
+                state.run_plan_with_eval(
+                    tvec!(input.clone().into_tvalue()),
+                    |ctx, op_state, node, inputs| {
+                        let t0 = std::time::Instant::now();
+                        let out = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                        times[node.id] += t0.elapsed().as_nanos() as u64;
+                        if run == 0 {
+                            order.push(node.id);
+                            names[node.id] = (node.name.clone(), node.op().name().to_string());
+                        }
+                        out
+                    },
+                )
+            })
+            .map_err(|e| e.to_string())?;
+            for (n, ns) in times.into_iter().enumerate() {
+                per_node_ns[n].push(ns);
+            }
+        }
+        Ok(order
+            .into_iter()
+            .map(|n| {
+                let v = &mut per_node_ns[n];
+                v.sort_unstable();
+                NodeProfile {
+                    node: names[n].0.clone(),
+                    op: names[n].1.clone(),
+                    p50_us: v[v.len() / 2] as f64 / 1000.0,
+                }
+            })
+            .collect())
+    }
+}
+
 /// Largest model file read, bytes (the reference Linformer is 12 MB).
 pub const MAX_MODEL_BYTES: u64 = 512 << 20;
 

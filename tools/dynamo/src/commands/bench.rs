@@ -72,6 +72,10 @@ pub enum BenchWhat {
         /// Skip onnxruntime.
         #[arg(long)]
         no_onnxruntime: bool,
+        /// Also time every node of each model's plan (1 thread): per operator and the
+        /// slowest nodes.
+        #[arg(long)]
+        profile: bool,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -148,6 +152,7 @@ pub fn bench(what: BenchWhat) -> Result<ExitCode> {
             threads,
             python,
             no_onnxruntime,
+            profile,
             json,
         } => {
             let cfg = load_config(&config)?;
@@ -181,8 +186,16 @@ pub fn bench(what: BenchWhat) -> Result<ExitCode> {
                 (!no_onnxruntime).then_some(py.as_str()),
             )
             .map_err(|e| anyhow!(e))?;
+            let mut text = b.table();
+            if profile {
+                for m in &list {
+                    let (ops, slow) = dynamo_bench::infer::infer_profile(&cfg, m, iterations, 12)
+                        .map_err(|e| anyhow!(e))?;
+                    text.push_str(&dynamo_bench::infer::profile_table(&m.name, &ops, &slow));
+                }
+            }
             (
-                b.table(),
+                text,
                 json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
             )
         }
