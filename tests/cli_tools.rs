@@ -1,5 +1,5 @@
 //! The offline commands as a user runs them: fk/ik cross-checks, scene + replay through the
-//! pipeline, cluster on .npy files, score on the DYNAMO-GRASP sample, busy-poll mode.
+//! pipeline, cluster on .npy files, score on the DYNAMO-GRASP sample, busy-poll and wait modes.
 
 mod common;
 
@@ -187,7 +187,9 @@ fn score_on_the_dynamo_grasp_sample() {
 }
 
 #[test]
-fn busy_poll_stages_run_the_same_pipeline() {
+fn busy_and_wait_poll_stages_run_the_same_pipeline() {
+    // The default wake-up is the hybrid wait (every other pipeline test runs it); the two
+    // others, mixed.
     let iso = Isolation::new("busy");
     let mut args: Vec<String> = [
         "run",
@@ -196,6 +198,8 @@ fn busy_poll_stages_run_the_same_pipeline() {
         "--json",
         "--set",
         "stages.crop.poll=\"busy\"",
+        "--set",
+        "stages.infer.poll=\"wait\"",
         "--set",
         "stages.reach.poll=\"busy\"",
     ]

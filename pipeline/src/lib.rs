@@ -9,11 +9,13 @@
 //! - [`runtime`]: the [`runtime::Stage`] / [`runtime::Source`] traits and the pinned-thread loop;
 //! - [`graph`]: the stage graph's declaration and checks (stages, edges, slots);
 //! - [`latency`]: HDR histograms and per-stage reports;
+//! - [`poll`]: the hybrid wait (sleep until the next frame is due, spin across its window);
 //! - [`ticker`]: periodic wake-ups on absolute deadlines (sources, replay, emulators);
 //! - [`rt`]: clock, pinning, SCHED_FIFO, mlockall.
 
 pub mod graph;
 pub mod latency;
+pub mod poll;
 pub mod rt;
 pub mod runtime;
 pub mod stats;

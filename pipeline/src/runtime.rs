@@ -7,7 +7,8 @@
 //! 3. new: construct the stage (`make`), which preallocates everything it needs;
 //! 4. open its input and output ports, then start: [`Stage::start`] may open side inputs;
 //! 5. signal readiness, then loop on its trigger until the stop flag: a processing stage
-//!    ([`run_stage`]) wakes on its input (WaitSet wake-up or busy poll), takes the newest
+//!    ([`run_stage`]) wakes on its input (WaitSet wake-up, busy poll, or the hybrid of
+//!    [`crate::poll`]), takes the newest
 //!    sample, loans the output in shared memory, processes in place, publishes; a source
 //!    ([`run_source`]) wakes on its camera period ([`crate::ticker::Ticker`]) and fills a
 //!    frame; both record latency and per-second intervals the same way;
@@ -17,6 +18,7 @@
 
 use crate::frames::*;
 use crate::latency::{LatencyHistogram, StageReport};
+use crate::poll::{hybrid_step, spin_until, ArrivalPredictor, HybridStep, WakeLead};
 use crate::rt::{now_ns, pin_current_thread, set_fifo_priority, sleep_until_ns, spin_for_us};
 use crate::ticker::Ticker;
 use crate::transport::{Edge, EdgePayload, Ipc, Transport};
@@ -352,21 +354,49 @@ where
                 detail: format!("{e:?}"),
             })?;
     thread.ready(ready);
+    let mut arrivals = ArrivalPredictor::new();
+    let mut wake_lead = WakeLead::default();
+    let wait_for = |timeout: Duration| {
+        let _ = waitset.wait_and_process_once_with_timeout(
+            |_| {
+                input.drain_events();
+                CallbackProgression::Continue
+            },
+            timeout,
+        );
+    };
 
     while !stop.load(Ordering::Relaxed) {
         thread.flush_interval_if_due(input.drops());
         // The trigger: a frame on the input edge.
         match settings.cfg.poll {
-            PollMode::Wait => {
-                let _ = waitset.wait_and_process_once_with_timeout(
-                    |_| {
-                        input.drain_events();
-                        CallbackProgression::Continue
-                    },
-                    STOP_POLL,
-                );
-            }
+            PollMode::Wait => wait_for(STOP_POLL),
             PollMode::Busy => core::hint::spin_loop(),
+            PollMode::Hybrid => {
+                let now = now_ns();
+                let max_sleep_ns = STOP_POLL.as_nanos() as u64;
+                let step = hybrid_step(
+                    &arrivals,
+                    settings.cfg.spin_us,
+                    wake_lead.lead_ns(),
+                    now,
+                    max_sleep_ns,
+                );
+                match step {
+                    HybridStep::Sleep { for_ns } if !input.has_samples() => {
+                        wait_for(Duration::from_nanos(for_ns.max(1)));
+                        if for_ns < max_sleep_ns && !input.has_samples() {
+                            wake_lead.observe(now + for_ns, now_ns());
+                        }
+                    }
+                    HybridStep::Sleep { .. } => {}
+                    HybridStep::Spin { until_ns } => {
+                        if spin_until(until_ns, || input.has_samples()) {
+                            input.drain_events();
+                        }
+                    }
+                }
+            }
         }
         stage.poll_side_inputs();
         let Some(sample) = input.latest()? else {
@@ -378,6 +408,9 @@ where
         if input_edge.from_drivers {
             sanitize_driver_header(&mut in_header, enter);
         }
+        // The hybrid wait predicts from when frames were sent, not from when this thread
+        // happened to take them.
+        arrivals.observe(in_header.publish_time_ns.min(enter));
         let mut header = in_header;
         header.stage_enter_ns[settings.slot] = enter;
         let mut out = match output.loan() {

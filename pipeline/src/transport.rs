@@ -966,6 +966,11 @@ impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
         &self.listener
     }
 
+    /// Whether a sample is waiting (for a spinning wait; takes nothing, counts nothing).
+    pub fn has_samples(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
+    }
+
     /// Consume pending wake-up events without blocking.
     pub fn drain_events(&self) {
         let _ = self.listener.try_wait(|_| {});

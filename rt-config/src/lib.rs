@@ -142,7 +142,15 @@ pub enum PollMode {
     Wait,
     /// Spin on the subscriber (lowest latency, burns the core; pin it to an isolated one).
     Busy,
+    /// Sleep in the WaitSet until just before the next frame is due (one mean interval after
+    /// the last), then spin across a `spin_us` window around it, yielding the core between
+    /// checks; outside the window as `wait`. Costs at most `spin_us` of CPU per frame.
+    Hybrid,
 }
+
+/// Default spin window of the hybrid wait, us: covers the upstream stages' usual jitter at
+/// 30 Hz (docs/deployment.md, "Wake-up") for about 1.5 % of a core per stage.
+pub const DEFAULT_SPIN_US: u64 = 500;
 
 /// Placement and budget of one stage thread.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -156,8 +164,11 @@ pub struct StageConfig {
     /// Unset: the stage's default from the graph (`dynamo graph`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub budget_us: Option<u64>,
-    /// Wake-up mode.
+    /// Wake-up mode (default `hybrid`: see [`PollMode::Hybrid`]).
     pub poll: PollMode,
+    /// Width of the hybrid wait's spin window around the predicted arrival, microseconds
+    /// (`poll = "hybrid"` only; 1..=20000).
+    pub spin_us: u64,
     /// Extra busy delay added to every frame, in microseconds: fault injection for HIL tests.
     pub inject_delay_us: u64,
 }
@@ -168,7 +179,8 @@ impl Default for StageConfig {
             core: None,
             priority: 0,
             budget_us: None,
-            poll: PollMode::Wait,
+            poll: PollMode::Hybrid,
+            spin_us: DEFAULT_SPIN_US,
             inject_delay_us: 0,
         }
     }
@@ -773,6 +785,13 @@ impl Config {
                     "SCHED_FIFO priorities are 1..=99 (0 = normal scheduling)",
                 ));
             }
+            if !(1..=20_000).contains(&s.spin_us) {
+                return Err(invalid(
+                    format!("stages.{name}.spin_us"),
+                    s.spin_us,
+                    "the hybrid wait's spin window must be 1..=20000 us",
+                ));
+            }
         }
         let g = &self.segment;
         if !(g.wall_margin_m >= 0.0 && g.wall_margin_m <= 0.05) {
@@ -1172,6 +1191,16 @@ mod tests {
     fn zero_budget_is_named() {
         let e = err_text("[stages.infer]\nbudget_us = 0\n");
         assert!(e.contains("stages.infer.budget_us = 0"), "{e}");
+    }
+
+    #[test]
+    fn spin_window_out_of_range_is_named() {
+        let e = err_text("[stages.cluster]\nspin_us = 0\n");
+        assert!(e.contains("stages.cluster.spin_us = 0"), "{e}");
+        let e = err_text("[stages.cluster]\npoll = \"hybrid\"\nspin_us = 50000\n");
+        assert!(e.contains("stages.cluster.spin_us = 50000"), "{e}");
+        let e = err_text("[stages.cluster]\npoll = \"spin\"\n");
+        assert!(e.contains("spin") && e.contains("hybrid"), "{e}");
     }
 
     #[test]
