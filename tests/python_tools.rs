@@ -317,3 +317,69 @@ fn our_epick_client_drives_a_pymodbus_gripper() {
     signal(server.child(), libc::SIGTERM);
     let _ = wait_exit(server.child(), Duration::from_secs(10), "pymodbus gripper");
 }
+
+/// `dynamo bench pipeline --vs-python`: both sides run on the shared sample, every stage has
+/// its Python counterpart's numbers, and the Python stack (sklearn DBSCAN) picks the same grasp
+/// cells from our map as our selection does: the comparison times the same work.
+#[test]
+fn bench_pipeline_vs_python_times_both_stacks_on_the_same_frame() {
+    let deps = python_deps();
+    let iso = Isolation::new("vspy");
+    let mut args: Vec<String> = [
+        "bench",
+        "pipeline",
+        "--vs-python",
+        "--frames",
+        "15",
+        "--json",
+        "--sample",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.push(
+        shared_dir()
+            .join("data/dynamo-grasp-samples/single")
+            .display()
+            .to_string(),
+    );
+    args.extend(iso.args());
+    let out = dynamo()
+        .args(&args)
+        .env("PYTHONPATH", &deps)
+        .env("DYNAMO_PYTHON", "python3")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    for stage in ["crop", "infer", "cluster", "reach", "end to end"] {
+        let r = rows
+            .iter()
+            .find(|r| r["stage"].as_str().unwrap().starts_with(stage))
+            .unwrap_or_else(|| panic!("no row {stage}: {v}"));
+        assert!(r["pipeline_p50_us"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["python_p50_us"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    assert_eq!(v["pipeline"]["frames"]["unaccounted"], 0, "{v}");
+    let ours = &v["our_cells_on_pipeline_map"];
+    let theirs: Vec<&serde_json::Value> = v["python"]["cluster_on_pipeline_maps"]["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| &c["cell"])
+        .collect();
+    assert!(!theirs.is_empty(), "{v}");
+    assert_eq!(&ours[0], theirs[0], "best grasp cell: ours vs sklearn's");
+    let solution = v["python"]["first_frame"]["ik"].as_array();
+    assert_eq!(
+        solution.map(|s| s.len()),
+        Some(6),
+        "ur-analytic-ik solved: {v}"
+    );
+    iso.assert_clean();
+}

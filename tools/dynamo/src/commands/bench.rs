@@ -3,7 +3,7 @@
 use crate::cli::{load_config, ConfigArgs};
 use anyhow::{anyhow, Result};
 use clap::Subcommand;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// What `dynamo bench` measures.
@@ -76,6 +76,36 @@ pub enum BenchWhat {
         /// slowest nodes.
         #[arg(long)]
         profile: bool,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The whole pipeline on one recorded frame replayed at the camera rate, per stage and end
+    /// to end; with --vs-python, the Python stack (numpy crop, onnxruntime, sklearn DBSCAN,
+    /// ur-analytic-ik: tools/reference/python_stack.py) on the same frame, and the ratios.
+    Pipeline {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Frames on each side.
+        #[arg(long, default_value_t = 300)]
+        frames: u64,
+        /// A DYNAMO-GRASP frame directory (default: the shared sample `single/`).
+        #[arg(long)]
+        sample: Option<PathBuf>,
+        /// Target object id in the sample's segmentation mask.
+        #[arg(long, default_value_t = 49)]
+        target: u8,
+        /// Also run the Python stack.
+        #[arg(long)]
+        vs_python: bool,
+        /// Python with tools/reference/requirements.txt installed (default: $DYNAMO_PYTHON or
+        /// python3).
+        #[arg(long)]
+        python: Option<String>,
+        /// onnxruntime intra-op threads on the Python side (the pipeline's inference runs
+        /// `infer.threads`, default 1).
+        #[arg(long, default_value_t = 1)]
+        python_threads: usize,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -196,6 +226,48 @@ pub fn bench(what: BenchWhat) -> Result<ExitCode> {
             }
             (
                 text,
+                json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
+            )
+        }
+        BenchWhat::Pipeline {
+            config,
+            frames,
+            sample,
+            target,
+            vs_python,
+            python,
+            python_threads,
+            json,
+        } => {
+            if frames == 0 {
+                return crate::cli::bad_input("--frames 0: the bench needs at least one frame");
+            }
+            // The shared data folder: DYNAMO_SHARED_DIR, else shared/ beside the checkout.
+            let sample = sample.unwrap_or_else(|| {
+                std::env::var_os("DYNAMO_SHARED_DIR")
+                    .map(PathBuf::from)
+                    .unwrap_or_else(|| {
+                        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
+                    })
+                    .join("data/dynamo-grasp-samples/single")
+            });
+            let python = vs_python.then(|| {
+                python
+                    .or_else(|| std::env::var("DYNAMO_PYTHON").ok())
+                    .unwrap_or_else(|| "python3".into())
+            });
+            let b = crate::commands::bench_pipeline::run(
+                &crate::commands::bench_pipeline::PipelineBenchArgs {
+                    config,
+                    frames,
+                    sample,
+                    target,
+                    python,
+                    python_threads,
+                },
+            )?;
+            (
+                b.table(),
                 json.then(|| serde_json::to_string_pretty(&b)).transpose()?,
             )
         }

@@ -1,6 +1,7 @@
 //! One module per command group; each holds its clap arguments and its command function.
 
 pub mod bench;
+pub mod bench_pipeline;
 pub mod camera;
 pub mod config;
 pub mod doctor;
