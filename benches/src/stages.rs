@@ -193,6 +193,14 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         k += 1;
         black_box(step.run(&tensors[i], model_code, &maps[i], 1, &mut cands));
     });
+    // Its first part alone: the selection (mask, threshold, DBSCAN, ranking).
+    let mut selector = dynamo_grasp::selection::Selector::new(&cfg.cluster);
+    let mut k = 0;
+    let selection_t = time_n(iterations, 5, || {
+        let i = k % tensors.len();
+        k += 1;
+        black_box(selector.rank(&maps[i], tensors[i].channel(3)).len());
+    });
     // DBSCAN on two inputs: the synthetic seal map with the most cells over the threshold (as
     // the cluster stage selects them), and a model-like map with two round high-affordance
     // blobs of radius 25 cells.
@@ -229,6 +237,10 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         Timing {
             name: "cluster stage (mask, DBSCAN, candidates)".into(),
             latency: cluster_t.summary(),
+        },
+        Timing {
+            name: "  of which the selection (mask, DBSCAN, ranking)".into(),
+            latency: selection_t.summary(),
         },
     ];
     let mut ratios = Vec::new();

@@ -139,23 +139,54 @@ impl Selector {
     pub fn rank(&mut self, map: &[f32], mask: &[f32]) -> &[RankedPick] {
         self.picks.clear();
         self.dbscan.clear();
+        self.selected.clear();
+        // One pass, a row at a time: the masked row (vectorised), its maximum, and only in a
+        // row that reaches the threshold the cells that do (ascending, as DBSCAN wants them).
+        let threshold = self.cfg.threshold;
         let mut max = f32::NEG_INFINITY;
-        for i in 0..GRID_CELLS {
-            let v = map[i] * mask[i];
-            let v = if v.is_finite() { v } else { 0.0 };
-            self.masked[i] = v;
-            max = max.max(v);
+        let mut max_row = 0;
+        for (r, (out, (m, k))) in self
+            .masked
+            .chunks_exact_mut(GRID)
+            .zip(map.chunks_exact(GRID).zip(mask.chunks_exact(GRID)))
+            .enumerate()
+        {
+            // 16 running maxima, one per lane, so that the loop vectorises (a single running
+            // maximum is a serial dependency the compiler may not reorder).
+            let mut lanes = [f32::NEG_INFINITY; 16];
+            for (o, (a, b)) in out
+                .chunks_exact_mut(16)
+                .zip(m.chunks_exact(16).zip(k.chunks_exact(16)))
+            {
+                for j in 0..16 {
+                    let v = a[j] * b[j];
+                    let v = if v.is_finite() { v } else { 0.0 };
+                    o[j] = v;
+                    lanes[j] = lanes[j].max(v);
+                }
+            }
+            let row_max = lanes.iter().fold(f32::NEG_INFINITY, |x, &y| x.max(y));
+            if row_max > max {
+                (max, max_row) = (row_max, r);
+            }
+            if row_max >= threshold {
+                let base = (r * GRID) as u32;
+                self.selected.extend(
+                    out.iter()
+                        .enumerate()
+                        .filter(|(_, &v)| v >= threshold)
+                        .map(|(c, _)| base + c as u32),
+                );
+            }
         }
         // NaN-safe: a map that is nowhere positive on the target has no candidate.
         if max.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             return &self.picks;
         }
         if max < self.cfg.argmax_below {
-            let i = self
-                .masked
-                .iter()
-                .position(|&v| v == max)
-                .expect("max exists");
+            // The first cell holding the maximum, row-major: in the first row that has it.
+            let row = &self.masked[max_row * GRID..(max_row + 1) * GRID];
+            let i = max_row * GRID + row.iter().position(|&v| v == max).expect("max exists");
             self.picks.push(RankedPick {
                 row: i / GRID,
                 col: i % GRID,
@@ -165,10 +196,6 @@ impl Selector {
             });
             return &self.picks;
         }
-        self.selected.clear();
-        let threshold = self.cfg.threshold;
-        self.selected
-            .extend((0..GRID_CELLS as u32).filter(|&i| self.masked[i as usize] >= threshold));
         let n = self.dbscan.run_cells(&self.selected);
         self.sums.clear();
         self.sums.resize(n, (0.0, 0.0, 0.0, 0));
