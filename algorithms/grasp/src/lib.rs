@@ -23,5 +23,6 @@ pub mod scorer;
 pub mod seal;
 pub mod segment;
 pub mod selection;
+pub mod trajectory;
 
 pub use decider::Decider;

@@ -20,10 +20,10 @@
 //!    to the entry, sampled against the position limits ruckig does not enforce
 //!    (`trajectory_error`).
 //!
-//! Allocation: the planner itself allocates nothing per frame; ruckig allocates inside each
-//! `calculate` (its dynamic-DoF vectors) and `at_time` returns Vecs, measured in
-//! `dynamo bench reach`.
+//! Allocation: none per frame; the trajectory is ruckig with six compile-time joints
+//! ([`crate::trajectory`]), whose calculation and sampling allocate nothing either.
 
+use crate::trajectory::JointTrajectory;
 use dynamo_contract::{DecisionStatus, GraspCandidate, GraspDecision};
 use dynamo_geometry::collision::{LinkShape, PodWalls, Wall};
 use dynamo_geometry::kinematics::{closest_within_limits, IkFailure, Joints, UrKinematics};
@@ -202,9 +202,9 @@ pub struct ReachPlanner {
     cup_clearance_m: f64,
     link_radii: [f64; 5],
     pod: PodWalls,
-    ruckig: ruckig::Ruckig,
-    input: ruckig::InputParameter,
-    trajectory: ruckig::Trajectory,
+    trajectory: JointTrajectory,
+    /// Duration of the last computed trajectory, s (0 before the first).
+    trajectory_duration_s: f64,
     last_contact: Option<Contact>,
     last_phase: ReachPhase,
     last_joints: Option<Joints>,
@@ -228,11 +228,7 @@ impl ReachPlanner {
     /// Build from the configuration (robot model, limits, hand-eye, TCP, bin).
     pub fn new(cfg: &Config) -> Self {
         let (q_min, q_max) = cfg.robot.position_limits_rad();
-        let mut input = ruckig::InputParameter::new(6);
         let v_max = cfg.robot.max_speed_rad_s();
-        input.max_velocity = v_max.to_vec();
-        input.max_acceleration = cfg.robot.max_acceleration_rad_s2.to_vec();
-        input.max_jerk = cfg.robot.max_jerk_rad_s3.to_vec();
         let r = &cfg.reach;
         Self {
             kin: UrKinematics::new(cfg.robot.dh_params()),
@@ -257,9 +253,12 @@ impl ReachPlanner {
                 cfg.cell.bin_size_m,
                 cfg.cell.pod_margin_m,
             ),
-            ruckig: ruckig::Ruckig::new_direct_and_offline(6),
-            input,
-            trajectory: ruckig::Trajectory::new_direct(6),
+            trajectory: JointTrajectory::new(
+                &v_max,
+                &cfg.robot.max_acceleration_rad_s2,
+                &cfg.robot.max_jerk_rad_s3,
+            ),
+            trajectory_duration_s: 0.0,
             last_contact: None,
             last_phase: ReachPhase::Grasp,
             last_joints: None,
@@ -598,13 +597,7 @@ impl ReachPlanner {
         state: &ArmState,
         target: &Joints,
     ) -> Result<f64, DecisionStatus> {
-        let inp = &mut self.input;
-        inp.current_position.copy_from_slice(&state.q);
-        inp.current_velocity.copy_from_slice(&state.dq);
-        inp.current_acceleration.copy_from_slice(&state.ddq);
-        inp.target_position.copy_from_slice(target);
-        inp.target_velocity.iter_mut().for_each(|x| *x = 0.0);
-        inp.target_acceleration.iter_mut().for_each(|x| *x = 0.0);
+        let mut start_acceleration = state.ddq;
         for j in 0..6 {
             // Ruckig rejects a start beyond its limits. A velocity beyond them is the caller's
             // error; a measured acceleration is a derivative estimate (the robot bridge's,
@@ -618,18 +611,18 @@ impl ReachPlanner {
                 return Err(DecisionStatus::TrajectoryError);
             }
             if state.ddq[j].abs() > self.a_max[j] {
-                inp.current_acceleration[j] = state.ddq[j].clamp(-self.a_max[j], self.a_max[j]);
+                start_acceleration[j] = state.ddq[j].clamp(-self.a_max[j], self.a_max[j]);
                 self.counts.clamped_start_accelerations += 1;
             }
         }
-        let r = self.ruckig.calculate(&mut self.input, &mut self.trajectory);
-        if !matches!(r, ruckig::Result::Working | ruckig::Result::Finished) {
-            return Err(DecisionStatus::TrajectoryError);
-        }
-        let duration = self.trajectory.get_duration();
+        let duration = self
+            .trajectory
+            .calculate(&state.q, &state.dq, &start_acceleration, target)
+            .map_err(|_| DecisionStatus::TrajectoryError)?;
         if !duration.is_finite() {
             return Err(DecisionStatus::TrajectoryError);
         }
+        self.trajectory_duration_s = duration;
         for k in 0..=TRAJECTORY_CHECKS {
             let (q, _, _) = self
                 .trajectory
@@ -641,7 +634,6 @@ impl ReachPlanner {
             if outside {
                 return Err(DecisionStatus::TrajectoryError);
             }
-            let q: Joints = [q[0], q[1], q[2], q[3], q[4], q[5]];
             self.contact_at(&q)?;
         }
         Ok(duration)
@@ -650,13 +642,13 @@ impl ReachPlanner {
     /// Samples (t, q, dq, ddq) of the last computed trajectory every `dt` seconds (tools and
     /// tests; allocates).
     pub fn trajectory_samples(&self, dt: f64) -> Vec<TrajectorySample> {
-        let d = self.trajectory.get_duration();
+        let d = self.trajectory_duration_s;
         let n = (d / dt).ceil() as usize;
         (0..=n)
             .map(|k| {
                 let t = (k as f64 * dt).min(d);
                 let (q, dq, ddq) = self.trajectory.at_time(t);
-                (t, q, dq, ddq)
+                (t, q.to_vec(), dq.to_vec(), ddq.to_vec())
             })
             .collect()
     }
