@@ -128,3 +128,41 @@ fn centroid_grasps_lie_on_the_target() {
 fn shipped_model_grasps_lie_on_the_target() {
     grasps_lie_on_target("model");
 }
+
+/// In steady state no stage allocates on its hot path beyond iceoryx2 0.10's loan, which
+/// allocates one `Rc` per loaned sample (iceoryx2-cal `arc_sync_policy/single_threaded.rs`,
+/// reported upstream; docs/performance.md): 1.0 per frame, counted by the `dynamo` binary's
+/// allocator from the first frame on. The reach stage's trajectory included (ruckig with six
+/// compile-time joints). With the learned model, inference adds tract's per-run tensors.
+#[test]
+fn no_stage_allocates_per_frame_beyond_the_loan() {
+    for (scorer, exempt) in [("seal", None), ("model", Some("infer"))] {
+        let iso = Isolation::new(&format!("allocs_{scorer}"));
+        let mut args: Vec<String> = ["run", "--frames", "40", "--json", "--set"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        args.push(format!("infer.scorer=\"{scorer}\""));
+        args.extend(iso.args());
+        args.extend(quick_scene_args());
+        let v = run_json(&args);
+        assert_eq!(v["frames"]["unaccounted"], 0, "{v}");
+        let mut seen = 0;
+        for s in v["stages"].as_array().unwrap() {
+            let name = s["name"].as_str().unwrap();
+            let per_frame = s["allocations_per_frame"].as_f64();
+            assert!(per_frame.is_some(), "{name}: allocations not counted");
+            if Some(name) == exempt {
+                continue;
+            }
+            assert_eq!(
+                per_frame,
+                Some(1.0),
+                "{scorer}: stage {name} allocates {per_frame:?} per frame"
+            );
+            seen += 1;
+        }
+        assert!(seen >= 4, "{v}");
+        iso.assert_clean();
+    }
+}
