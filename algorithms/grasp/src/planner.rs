@@ -598,7 +598,7 @@ impl ReachPlanner {
         target: &Joints,
     ) -> Result<f64, DecisionStatus> {
         let mut start_acceleration = state.ddq;
-        for j in 0..6 {
+        for (j, a_start) in start_acceleration.iter_mut().enumerate() {
             // Ruckig rejects a start beyond its limits. A velocity beyond them is the caller's
             // error; a measured acceleration is a derivative estimate (the robot bridge's,
             // from consecutive velocities) whose noise can exceed what the arm can do, so it
@@ -611,7 +611,7 @@ impl ReachPlanner {
                 return Err(DecisionStatus::TrajectoryError);
             }
             if state.ddq[j].abs() > self.a_max[j] {
-                start_acceleration[j] = state.ddq[j].clamp(-self.a_max[j], self.a_max[j]);
+                *a_start = state.ddq[j].clamp(-self.a_max[j], self.a_max[j]);
                 self.counts.clamped_start_accelerations += 1;
             }
         }

@@ -80,11 +80,8 @@ fn reference(cfg: &ClusterConfig, map: &[f32], mask: &[f32]) -> Vec<RankedPick> 
 fn random_case(rng: &mut ChaCha8Rng, blobs: usize, peak: f32) -> (Vec<f32>, Vec<f32>) {
     let mut map: Vec<f32> = (0..GRID_CELLS).map(|_| rng.random::<f32>() * 0.5).collect();
     for _ in 0..blobs {
-        let (cr, cc) = (
-            rng.random_range(10..246) as i32,
-            rng.random_range(10..246) as i32,
-        );
-        let radius = rng.random_range(2..12) as i32;
+        let (cr, cc) = (rng.random_range(10..246i32), rng.random_range(10..246i32));
+        let radius = rng.random_range(2..12i32);
         for r in (cr - radius).max(0)..(cr + radius).min(GRID as i32) {
             for c in (cc - radius).max(0)..(cc + radius).min(GRID as i32) {
                 let d2 = ((r - cr).pow(2) + (c - cc).pow(2)) as f32;
