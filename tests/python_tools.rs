@@ -325,7 +325,8 @@ fn our_epick_client_drives_a_pymodbus_gripper() {
 fn bench_pipeline_vs_python_times_both_stacks_on_the_same_frame() {
     let deps = python_deps();
     let iso = Isolation::new("vspy");
-    let mut args: Vec<String> = [
+    let sample = shared_dir().join("data/dynamo-grasp-samples/single");
+    let args = iso.with(&[
         "bench",
         "pipeline",
         "--vs-python",
@@ -333,29 +334,15 @@ fn bench_pipeline_vs_python_times_both_stacks_on_the_same_frame() {
         "15",
         "--json",
         "--sample",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    args.push(
-        shared_dir()
-            .join("data/dynamo-grasp-samples/single")
-            .display()
-            .to_string(),
+        sample.to_str().unwrap(),
+    ]);
+    let v = run_json_env(
+        &args,
+        &[
+            ("PYTHONPATH", deps.as_os_str()),
+            ("DYNAMO_PYTHON", "python3".as_ref()),
+        ],
     );
-    args.extend(iso.args());
-    let out = dynamo()
-        .args(&args)
-        .env("PYTHONPATH", &deps)
-        .env("DYNAMO_PYTHON", "python3")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let rows = v["rows"].as_array().unwrap();
     for stage in ["crop", "infer", "cluster", "reach", "end to end"] {
         let r = rows

@@ -242,31 +242,20 @@ pub fn profile_table(model: &str, ops: &[ProfileRow], slow: &[ProfileRow]) -> St
     let total: f64 = ops.iter().map(|r| r.p50_us).sum();
     let mut s =
         format!("tract profile of {model} at 1 thread: {total:.0} us per run summed over nodes\n");
-    s.push_str(&format!(
-        "{:<24} {:<44} {:>9} {:>6}\n",
-        "op", "nodes", "p50_us", "share"
-    ));
-    for r in ops {
+    for (title, what, rows) in [("", "nodes", ops), ("slowest nodes\n", "node", slow)] {
         s.push_str(&format!(
-            "{:<24} {:<44} {:>9.1} {:>5.1}%\n",
-            r.op,
-            r.what,
-            r.p50_us,
-            100.0 * r.share
+            "{title}{:<24} {:<44} {:>9} {:>6}\n",
+            "op", what, "p50_us", "share"
         ));
-    }
-    s.push_str(&format!(
-        "slowest nodes\n{:<24} {:<44} {:>9} {:>6}\n",
-        "op", "node", "p50_us", "share"
-    ));
-    for r in slow {
-        s.push_str(&format!(
-            "{:<24} {:<44} {:>9.1} {:>5.1}%\n",
-            r.op,
-            r.what,
-            r.p50_us,
-            100.0 * r.share
-        ));
+        for r in rows {
+            s.push_str(&format!(
+                "{:<24} {:<44} {:>9.1} {:>5.1}%\n",
+                r.op,
+                r.what,
+                r.p50_us,
+                100.0 * r.share
+            ));
+        }
     }
     s
 }

@@ -102,7 +102,16 @@ pub fn dynamo() -> Command {
 
 /// Run dynamo to completion, assert it succeeded, and parse its stdout as JSON.
 pub fn run_json(args: &[String]) -> serde_json::Value {
-    let out = dynamo().args(args).output().expect("run dynamo");
+    run_json_env(args, &[])
+}
+
+/// [`run_json`] with extra environment variables (e.g. PYTHONPATH for a Python child).
+pub fn run_json_env(args: &[String], env: &[(&str, &std::ffi::OsStr)]) -> serde_json::Value {
+    let out = dynamo()
+        .args(args)
+        .envs(env.iter().copied())
+        .output()
+        .expect("run dynamo");
     assert!(
         out.status.success(),
         "{args:?}: {}",
