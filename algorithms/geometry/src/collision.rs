@@ -40,6 +40,20 @@ impl Aabb {
         );
         d.norm()
     }
+
+    /// The squared [`Aabb::distance`] (no square root: the samples compare against a squared
+    /// limit).
+    pub fn distance_squared(&self, p: &Vector3<f64>) -> f64 {
+        let dx = (self.min.x - p.x).max(0.0).max(p.x - self.max.x);
+        let dy = (self.min.y - p.y).max(0.0).max(p.y - self.max.y);
+        let dz = (self.min.z - p.z).max(0.0).max(p.z - self.max.z);
+        dx * dx + dy * dy + dz * dz
+    }
+
+    /// Whether this box and the box `[lo - margin, hi + margin]` overlap.
+    pub fn overlaps_grown(&self, lo: &Vector3<f64>, hi: &Vector3<f64>, margin: f64) -> bool {
+        (0..3).all(|i| lo[i] - margin <= self.max[i] && hi[i] + margin >= self.min[i])
+    }
 }
 
 /// The pod's solid parts around the bin, in [`PodWalls::boxes`] order.
@@ -128,9 +142,13 @@ impl PodWalls {
         }
     }
 
-    /// The first wall a base-frame point (moved into the bin frame) is closer than `limit` to.
-    fn wall_near(&self, p_bin: &Vector3<f64>, limit: f64) -> Option<usize> {
-        self.boxes.iter().position(|w| w.distance(p_bin) < limit)
+    /// The first wall among `walls` (a bit per [`Wall::ALL`] index) a bin-frame point is
+    /// closer than `limit` to.
+    fn wall_near(&self, walls: u8, p_bin: &Vector3<f64>, limit: f64) -> Option<usize> {
+        let limit_sq = limit * limit;
+        (0..self.boxes.len()).find(|&i| {
+            walls & (1 << i) != 0 && limit > 0.0 && self.boxes[i].distance_squared(p_bin) < limit_sq
+        })
     }
 
     /// The first wall the link comes closer than `clearance` to, if any.
@@ -142,11 +160,21 @@ impl PodWalls {
         let len = axis.norm();
         let steps = ((len / SAMPLE_STEP_M).ceil() as usize).clamp(1, 512);
         let bound = link.radius + clearance;
+        // Only the walls the link's bounding box, grown by the bound, overlaps can come within
+        // the bound of a point on it (every point of the link lies in that box): the others
+        // are skipped, most links touch none.
+        let (lo, hi) = (a.inf(&b), a.sup(&b));
+        let walls = (0..self.boxes.len())
+            .filter(|&i| self.boxes[i].overlaps_grown(&lo, &hi, bound))
+            .fold(0u8, |m, i| m | 1 << i);
+        if walls == 0 {
+            return None;
+        }
         // The capsule bound: no axis point within radius + clearance of a wall means clear.
         let mut near = None;
         for k in 0..=steps {
             let p = a + axis * (k as f64 / steps as f64);
-            if let Some(w) = self.wall_near(&p, bound) {
+            if let Some(w) = self.wall_near(walls, &p, bound) {
                 near = Some(w);
                 break;
             }
@@ -173,17 +201,17 @@ impl PodWalls {
         for k in 0..=steps {
             let c = a + axis * (k as f64 / steps as f64);
             for p in ring(c, link.radius) {
-                if let Some(w) = self.wall_near(&p, clearance) {
+                if let Some(w) = self.wall_near(walls, &p, clearance) {
                     return Some(Wall::ALL[w]);
                 }
             }
         }
         for c in [a, b] {
-            if let Some(w) = self.wall_near(&c, clearance) {
+            if let Some(w) = self.wall_near(walls, &c, clearance) {
                 return Some(Wall::ALL[w]);
             }
             for p in ring(c, link.radius * 0.5) {
-                if let Some(w) = self.wall_near(&p, clearance) {
+                if let Some(w) = self.wall_near(walls, &p, clearance) {
                     return Some(Wall::ALL[w]);
                 }
             }
@@ -236,6 +264,82 @@ mod tests {
         assert_eq!(
             p.first_hit(&cyl([-0.2, 0.2, 0.11], [0.05, 0.2, 0.11], 0.02), 0.005),
             Some(Wall::SidePlusY)
+        );
+    }
+
+    /// `first_hit` without the bounding-box pruning and with plain distances: every wall at
+    /// every sample, as the check was first written.
+    fn first_hit_unpruned(p: &PodWalls, link: &LinkShape, clearance: f64) -> Option<Wall> {
+        let near =
+            |q: &Vector3<f64>, limit: f64| p.boxes.iter().position(|w| w.distance(q) < limit);
+        let a = (p.bin_from_base * Point3::from(link.a)).coords;
+        let b = (p.bin_from_base * Point3::from(link.b)).coords;
+        let axis = b - a;
+        let len = axis.norm();
+        let steps = ((len / SAMPLE_STEP_M).ceil() as usize).clamp(1, 512);
+        let bound = link.radius + clearance;
+        let w = (0..=steps).find_map(|k| near(&(a + axis * (k as f64 / steps as f64)), bound))?;
+        if !link.flat_ends || len < 1e-9 {
+            return Some(Wall::ALL[w]);
+        }
+        let u = axis / len;
+        let helper = if u.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let e1 = u.cross(&helper).normalize();
+        let e2 = u.cross(&e1);
+        let ring = |c: Vector3<f64>, r: f64| {
+            (0..RING_POINTS).map(move |i| {
+                let t = i as f64 * std::f64::consts::TAU / RING_POINTS as f64;
+                c + (e1 * t.cos() + e2 * t.sin()) * r
+            })
+        };
+        for k in 0..=steps {
+            for q in ring(a + axis * (k as f64 / steps as f64), link.radius) {
+                if let Some(w) = near(&q, clearance) {
+                    return Some(Wall::ALL[w]);
+                }
+            }
+        }
+        for c in [a, b] {
+            if let Some(w) = near(&c, clearance) {
+                return Some(Wall::ALL[w]);
+            }
+            for q in ring(c, link.radius * 0.5) {
+                if let Some(w) = near(&q, clearance) {
+                    return Some(Wall::ALL[w]);
+                }
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn pruning_by_bounding_box_changes_no_answer() {
+        let p = pod();
+        // Random links around and into the bin, thick and thin, capsules and cylinders.
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut next = move || rng.random::<f64>();
+        let mut hits = 0;
+        for _ in 0..4000 {
+            let mut pt = || [next() * 0.6 - 0.35, next() * 0.6 - 0.3, next() * 0.5 - 0.15];
+            let link = LinkShape {
+                a: Vector3::from(pt()),
+                b: Vector3::from(pt()),
+                radius: next() * 0.06,
+                flat_ends: next() < 0.5,
+            };
+            let clearance = next() * 0.01;
+            let want = first_hit_unpruned(&p, &link, clearance);
+            assert_eq!(p.first_hit(&link, clearance), want, "{link:?} {clearance}");
+            hits += want.is_some() as usize;
+        }
+        assert!(
+            (500..3500).contains(&hits),
+            "both outcomes exercised: {hits} hits"
         );
     }
 
