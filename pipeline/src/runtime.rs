@@ -389,7 +389,9 @@ where
                             wake_lead.observe(now + for_ns, now_ns());
                         }
                     }
-                    HybridStep::Sleep { .. } => {}
+                    // A frame is already waiting: take it, and its wake-up event with it (a
+                    // pending event would end the next timed wait at once).
+                    HybridStep::Sleep { .. } => input.drain_events(),
                     HybridStep::Spin { until_ns } => {
                         if spin_until(until_ns, || input.has_samples()) {
                             input.drain_events();

@@ -144,7 +144,8 @@ pub enum PollMode {
     Busy,
     /// Sleep in the WaitSet until just before the next frame is due (one mean interval after
     /// the last), then spin across a `spin_us` window around it, yielding the core between
-    /// checks; outside the window as `wait`. Costs at most `spin_us` of CPU per frame.
+    /// checks; outside the window as `wait`. Costs at most `spin_us` plus the wake lead (twice
+    /// the timed wait's measured lateness, at most 2 ms) of CPU per frame.
     Hybrid,
 }
 
