@@ -41,15 +41,6 @@ impl Aabb {
         d.norm()
     }
 
-    /// The squared [`Aabb::distance`] (no square root: the samples compare against a squared
-    /// limit).
-    pub fn distance_squared(&self, p: &Vector3<f64>) -> f64 {
-        let dx = (self.min.x - p.x).max(0.0).max(p.x - self.max.x);
-        let dy = (self.min.y - p.y).max(0.0).max(p.y - self.max.y);
-        let dz = (self.min.z - p.z).max(0.0).max(p.z - self.max.z);
-        dx * dx + dy * dy + dz * dz
-    }
-
     /// Whether this box and the box `[lo - margin, hi + margin]` overlap.
     pub fn overlaps_grown(&self, lo: &Vector3<f64>, hi: &Vector3<f64>, margin: f64) -> bool {
         (0..3).all(|i| lo[i] - margin <= self.max[i] && hi[i] + margin >= self.min[i])
@@ -145,13 +136,49 @@ impl PodWalls {
     /// The first wall among `walls` (a bit per [`Wall::ALL`] index) a bin-frame point is
     /// closer than `limit` to.
     fn wall_near(&self, walls: u8, p_bin: &Vector3<f64>, limit: f64) -> Option<usize> {
-        let limit_sq = limit * limit;
-        (0..self.boxes.len()).find(|&i| {
-            walls & (1 << i) != 0 && limit > 0.0 && self.boxes[i].distance_squared(p_bin) < limit_sq
-        })
+        (0..self.boxes.len())
+            .find(|&i| walls & (1 << i) != 0 && self.boxes[i].distance(p_bin) < limit)
     }
 
-    /// The first wall the link comes closer than `clearance` to, if any.
+    /// The first sample k of `0..=steps` at which `a + axis * (k / steps) (+ offset)` is closer
+    /// than `limit` to wall `w`. Samples that cannot be are skipped: the distance to a box
+    /// changes by at most the distance moved, one step per sample, so from a sample at
+    /// distance d the next `floor((d - limit) / step) - 1` cannot come within `limit` (the one
+    /// after them is checked, a whole step of margin against rounding). The samples checked
+    /// are computed exactly as a plain loop over every sample computes them.
+    fn first_sample_near(
+        &self,
+        w: usize,
+        (a, axis, steps): (&Vector3<f64>, &Vector3<f64>, usize),
+        offset: Option<&Vector3<f64>>,
+        limit: f64,
+    ) -> Option<usize> {
+        let step_m = axis.norm() / steps as f64;
+        let wall = &self.boxes[w];
+        let mut k = 0;
+        while k <= steps {
+            let c = a + axis * (k as f64 / steps as f64);
+            let d = match offset {
+                Some(o) => wall.distance(&(c + o)),
+                None => wall.distance(&c),
+            };
+            if d < limit {
+                return Some(k);
+            }
+            let skip = ((d - limit) / step_m).floor();
+            if !skip.is_finite() {
+                // A point that does not move (step 0), or NaN: no later sample differs.
+                return None;
+            }
+            k = k.saturating_add((skip as usize).max(1));
+        }
+        None
+    }
+
+    /// The first wall the link comes closer than `clearance` to, if any: sampled every
+    /// [`SAMPLE_STEP_M`] along the axis (a capsule of radius + clearance first; for a cylinder
+    /// then its surface rings and end discs), the first sample in axis order, walls in
+    /// [`Wall::ALL`] order at the same sample.
     pub fn first_hit(&self, link: &LinkShape, clearance: f64) -> Option<Wall> {
         let a = self.bin_from_base * Point3::from(link.a);
         let b = self.bin_from_base * Point3::from(link.b);
@@ -164,22 +191,28 @@ impl PodWalls {
         // the bound of a point on it (every point of the link lies in that box): the others
         // are skipped, most links touch none.
         let (lo, hi) = (a.inf(&b), a.sup(&b));
-        let walls = (0..self.boxes.len())
-            .filter(|&i| self.boxes[i].overlaps_grown(&lo, &hi, bound))
-            .fold(0u8, |m, i| m | 1 << i);
-        if walls == 0 {
-            return None;
-        }
-        // The capsule bound: no axis point within radius + clearance of a wall means clear.
-        let mut near = None;
-        for k in 0..=steps {
-            let p = a + axis * (k as f64 / steps as f64);
-            if let Some(w) = self.wall_near(walls, &p, bound) {
-                near = Some(w);
-                break;
+        let mut near_walls = [0usize; 5];
+        let mut n_walls = 0;
+        for (i, wall) in self.boxes.iter().enumerate() {
+            if wall.overlaps_grown(&lo, &hi, bound) {
+                near_walls[n_walls] = i;
+                n_walls += 1;
             }
         }
-        let w = near?;
+        let near_walls = &near_walls[..n_walls];
+        let samples = (&a, &axis, steps);
+        // The earliest (sample, then wall order) among several scans.
+        let earliest = |best: Option<(usize, usize)>, k: Option<usize>, w: usize| match (best, k) {
+            (Some((bk, _)), Some(k)) if k < bk => Some((k, w)),
+            (None, Some(k)) => Some((k, w)),
+            _ => best,
+        };
+        // The capsule bound: no axis point within radius + clearance of a wall means clear.
+        let mut first = None;
+        for &w in near_walls {
+            first = earliest(first, self.first_sample_near(w, samples, None, bound), w);
+        }
+        let (_, w) = first?;
         if !link.flat_ends || len < 1e-9 {
             return Some(Wall::ALL[w]);
         }
@@ -192,26 +225,33 @@ impl PodWalls {
         };
         let e1 = u.cross(&helper).normalize();
         let e2 = u.cross(&e1);
-        let ring = |centre: Vector3<f64>, r: f64| {
-            (0..RING_POINTS).map(move |i| {
-                let t = i as f64 * std::f64::consts::TAU / RING_POINTS as f64;
-                centre + (e1 * t.cos() + e2 * t.sin()) * r
-            })
+        let ring_offset = |i: usize, r: f64| {
+            let t = i as f64 * std::f64::consts::TAU / RING_POINTS as f64;
+            (e1 * t.cos() + e2 * t.sin()) * r
         };
-        for k in 0..=steps {
-            let c = a + axis * (k as f64 / steps as f64);
-            for p in ring(c, link.radius) {
-                if let Some(w) = self.wall_near(walls, &p, clearance) {
-                    return Some(Wall::ALL[w]);
-                }
+        // The lateral rings: the first sample, then ring point, then wall.
+        let mut first = None;
+        for i in 0..RING_POINTS {
+            let o = ring_offset(i, link.radius);
+            for &w in near_walls {
+                first = earliest(
+                    first,
+                    self.first_sample_near(w, samples, Some(&o), clearance),
+                    w,
+                );
             }
         }
+        if let Some((_, w)) = first {
+            return Some(Wall::ALL[w]);
+        }
+        let mask = near_walls.iter().fold(0u8, |m, &i| m | 1 << i);
         for c in [a, b] {
-            if let Some(w) = self.wall_near(walls, &c, clearance) {
+            if let Some(w) = self.wall_near(mask, &c, clearance) {
                 return Some(Wall::ALL[w]);
             }
-            for p in ring(c, link.radius * 0.5) {
-                if let Some(w) = self.wall_near(walls, &p, clearance) {
+            for i in 0..RING_POINTS {
+                let p = c + ring_offset(i, link.radius * 0.5);
+                if let Some(w) = self.wall_near(mask, &p, clearance) {
                     return Some(Wall::ALL[w]);
                 }
             }
