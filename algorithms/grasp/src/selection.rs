@@ -57,11 +57,42 @@ pub struct RankedPick {
     pub label: u32,
 }
 
+/// A cell of the map on the target: map x mask, 0 where that is not finite.
+#[inline]
+fn masked_cell(map: f32, mask: f32) -> f32 {
+    let v = map * mask;
+    if v.is_finite() {
+        v
+    } else {
+        0.0
+    }
+}
+
+/// One row of [`masked_cell`]s into `out`; returns the row's maximum. 16 running maxima, one
+/// per lane, so that the loop vectorises (a single running maximum is a serial dependency the
+/// compiler may not reorder).
+fn masked_row(map: &[f32], mask: &[f32], out: &mut [f32; GRID]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    for (o, (a, b)) in out
+        .chunks_exact_mut(16)
+        .zip(map.chunks_exact(16).zip(mask.chunks_exact(16)))
+    {
+        for j in 0..16 {
+            let v = masked_cell(a[j], b[j]);
+            o[j] = v;
+            lanes[j] = lanes[j].max(v);
+        }
+    }
+    lanes.iter().fold(f32::NEG_INFINITY, |x, &y| x.max(y))
+}
+
 /// The post-processing with its preallocated buffers.
 pub struct Selector {
     cfg: ClusterConfig,
     dbscan: GridDbscan,
-    masked: Vec<f32>,
+    /// One row of the masked map (the pass works a row at a time in L1, writing nothing
+    /// the size of the grid).
+    row: [f32; GRID],
     selected: Vec<u32>,
     sums: Vec<(f64, f64, f64, u32)>,
     order: Vec<(f32, u32)>,
@@ -74,7 +105,7 @@ impl Selector {
         Self {
             cfg: cfg.clone(),
             dbscan: GridDbscan::new(cfg.eps_px, cfg.min_samples),
-            masked: vec![0.0; GRID_CELLS],
+            row: [0.0; GRID],
             selected: Vec::with_capacity(GRID_CELLS),
             sums: Vec::with_capacity(GRID_CELLS),
             order: Vec::with_capacity(GRID_CELLS),
@@ -140,39 +171,26 @@ impl Selector {
         self.picks.clear();
         self.dbscan.clear();
         self.selected.clear();
-        // One pass, a row at a time: the masked row (vectorised), its maximum, and only in a
-        // row that reaches the threshold the cells that do (ascending, as DBSCAN wants them).
+        // One pass, a row at a time: the masked row (vectorised, into a row buffer), its
+        // maximum, and only in a row that reaches the threshold the cells that do (ascending,
+        // as DBSCAN wants them). Reads the map and the mask once, writes nothing grid-sized.
         let threshold = self.cfg.threshold;
         let mut max = f32::NEG_INFINITY;
         let mut max_row = 0;
-        for (r, (out, (m, k))) in self
-            .masked
-            .chunks_exact_mut(GRID)
-            .zip(map.chunks_exact(GRID).zip(mask.chunks_exact(GRID)))
+        for (r, (m, k)) in map
+            .chunks_exact(GRID)
+            .zip(mask.chunks_exact(GRID))
             .enumerate()
         {
-            // 16 running maxima, one per lane, so that the loop vectorises (a single running
-            // maximum is a serial dependency the compiler may not reorder).
-            let mut lanes = [f32::NEG_INFINITY; 16];
-            for (o, (a, b)) in out
-                .chunks_exact_mut(16)
-                .zip(m.chunks_exact(16).zip(k.chunks_exact(16)))
-            {
-                for j in 0..16 {
-                    let v = a[j] * b[j];
-                    let v = if v.is_finite() { v } else { 0.0 };
-                    o[j] = v;
-                    lanes[j] = lanes[j].max(v);
-                }
-            }
-            let row_max = lanes.iter().fold(f32::NEG_INFINITY, |x, &y| x.max(y));
+            let row_max = masked_row(m, k, &mut self.row);
             if row_max > max {
                 (max, max_row) = (row_max, r);
             }
             if row_max >= threshold {
                 let base = (r * GRID) as u32;
                 self.selected.extend(
-                    out.iter()
+                    self.row
+                        .iter()
                         .enumerate()
                         .filter(|(_, &v)| v >= threshold)
                         .map(|(c, _)| base + c as u32),
@@ -185,8 +203,9 @@ impl Selector {
         }
         if max < self.cfg.argmax_below {
             // The first cell holding the maximum, row-major: in the first row that has it.
-            let row = &self.masked[max_row * GRID..(max_row + 1) * GRID];
-            let i = max_row * GRID + row.iter().position(|&v| v == max).expect("max exists");
+            let cells = max_row * GRID..(max_row + 1) * GRID;
+            masked_row(&map[cells.clone()], &mask[cells], &mut self.row);
+            let i = max_row * GRID + self.row.iter().position(|&v| v == max).expect("max exists");
             self.picks.push(RankedPick {
                 row: i / GRID,
                 col: i % GRID,
@@ -206,7 +225,7 @@ impl Selector {
                 let s = &mut self.sums[l as usize];
                 s.0 += (i / GRID) as f64;
                 s.1 += (i % GRID) as f64;
-                s.2 += self.masked[i] as f64;
+                s.2 += masked_cell(map[i], mask[i]) as f64;
                 s.3 += 1;
             }
         }
@@ -226,7 +245,12 @@ impl Selector {
             .sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.label.cmp(&b.label)));
         if self.picks.is_empty() {
             let (mut sr, mut sc, mut k) = (0f64, 0f64, 0u32);
-            for (i, &v) in self.masked.iter().enumerate() {
+            for (i, v) in map
+                .iter()
+                .zip(mask)
+                .map(|(&a, &b)| masked_cell(a, b))
+                .enumerate()
+            {
                 if v == max {
                     sr += (i / GRID) as f64;
                     sc += (i % GRID) as f64;
