@@ -12,11 +12,14 @@
 //!    to wake early by the timed wait's own lateness ([`WakeLead`]);
 //! 4. in the window: check the subscriber, [`std::thread::yield_now`] between checks so that a
 //!    stage sharing the core (the upstream one producing the frame) keeps running;
-//! 5. after the window with nothing: back to the WaitSet until the next event.
+//! 5. after the window with nothing: back to the WaitSet until the next event;
+//! 6. where windows keep missing (the input's timing varies by more than the window), the
+//!    stage stops spinning and waits as `wait` does, probing one window in 16 ([`SpinPayoff`]).
 //!
-//! The CPU cost is at most `spin_us` per frame; a frame outside the window costs a normal
-//! wake-up, never more. The stage loop ([`crate::runtime::run_stage`]) calls
-//! [`ArrivalPredictor::observe`] with each frame's arrival.
+//! The CPU cost is at most `spin_us` plus the wake lead per frame, and close to none where
+//! spinning does not pay; a frame outside the window costs a normal wake-up, never more. The
+//! stage loop ([`crate::runtime::run_stage`]) calls [`ArrivalPredictor::observe`] with each
+//! frame's arrival.
 
 use crate::rt::now_ns;
 
@@ -91,6 +94,55 @@ impl WakeLead {
     /// How long before the spin window the timed wait should end, ns.
     pub fn lead_ns(&self) -> u64 {
         (2 * self.mean_overshoot_ns).min(MAX_WAKE_LEAD_NS)
+    }
+}
+
+/// Whether spinning pays at a stage: the share of spin windows that caught their frame, as
+/// an exponential average (weight 1/8). Below [`MIN_SPIN_HIT_RATE`] the stage sleeps through
+/// its windows as `wait` does, and spins one window in [`SPIN_PROBE_EVERY`] to notice when its
+/// input has become regular again. A stage after one whose time varies by more than the window
+/// (the stages after inference) stops paying for spins that miss.
+#[derive(Debug, Clone)]
+pub struct SpinPayoff {
+    /// Hit rate in 1/256 units.
+    hit_rate_q8: u32,
+    skipped: u32,
+}
+
+/// The hit rate, out of 256, below which a stage stops spinning.
+pub const MIN_SPIN_HIT_RATE: u32 = 128;
+/// While spinning does not pay, one window in this many is still spun (a probe).
+pub const SPIN_PROBE_EVERY: u32 = 16;
+
+impl Default for SpinPayoff {
+    fn default() -> Self {
+        // Optimistic: a new stage spins until its windows show they miss.
+        Self {
+            hit_rate_q8: 256,
+            skipped: 0,
+        }
+    }
+}
+
+impl SpinPayoff {
+    /// Whether to spin across the window that is opening now.
+    pub fn should_spin(&mut self) -> bool {
+        if self.hit_rate_q8 >= MIN_SPIN_HIT_RATE {
+            return true;
+        }
+        self.skipped += 1;
+        if self.skipped >= SPIN_PROBE_EVERY {
+            self.skipped = 0;
+            return true;
+        }
+        false
+    }
+
+    /// Record whether a spun window caught its frame.
+    pub fn record(&mut self, caught: bool) {
+        let target = if caught { 256 } else { 0 } as i64;
+        let rate = self.hit_rate_q8 as i64;
+        self.hit_rate_q8 = (rate + (target - rate) / 8) as u32;
     }
 }
 
@@ -233,6 +285,34 @@ mod tests {
         ));
         lead.observe(0, 10_000 * MS);
         assert!(lead.lead_ns() <= MAX_WAKE_LEAD_NS, "a stall is capped");
+    }
+
+    #[test]
+    fn spinning_stops_where_windows_miss_and_probes_to_come_back() {
+        let mut p = SpinPayoff::default();
+        assert!(p.should_spin());
+        // Windows that miss: after a few the stage sleeps through them.
+        let mut spun = 0;
+        for _ in 0..40 {
+            if p.should_spin() {
+                spun += 1;
+                p.record(false);
+            }
+        }
+        assert!(spun < 20, "spun {spun} of 40 missing windows");
+        // Asleep, it still probes one window in SPIN_PROBE_EVERY ...
+        let probes = (0..64).filter(|_| p.should_spin()).count();
+        assert_eq!(probes, 64 / SPIN_PROBE_EVERY as usize);
+        // ... and windows that catch bring the spinning back.
+        for _ in 0..64 {
+            if p.should_spin() {
+                p.record(true);
+            }
+        }
+        for _ in 0..16 {
+            p.record(true);
+        }
+        assert!(p.should_spin() && p.should_spin());
     }
 
     #[test]

@@ -18,7 +18,7 @@
 
 use crate::frames::*;
 use crate::latency::{LatencyHistogram, StageReport};
-use crate::poll::{hybrid_step, spin_until, ArrivalPredictor, HybridStep, WakeLead};
+use crate::poll::{hybrid_step, spin_until, ArrivalPredictor, HybridStep, SpinPayoff, WakeLead};
 use crate::rt::{now_ns, pin_current_thread, set_fifo_priority, sleep_until_ns, spin_for_us};
 use crate::ticker::Ticker;
 use crate::transport::{Edge, EdgePayload, Ipc, Transport};
@@ -356,6 +356,7 @@ where
     thread.ready(ready);
     let mut arrivals = ArrivalPredictor::new();
     let mut wake_lead = WakeLead::default();
+    let mut spin_payoff = SpinPayoff::default();
     let wait_for = |timeout: Duration| {
         let _ = waitset.wait_and_process_once_with_timeout(
             |_| {
@@ -392,11 +393,15 @@ where
                     // A frame is already waiting: take it, and its wake-up event with it (a
                     // pending event would end the next timed wait at once).
                     HybridStep::Sleep { .. } => input.drain_events(),
-                    HybridStep::Spin { until_ns } => {
-                        if spin_until(until_ns, || input.has_samples()) {
+                    HybridStep::Spin { until_ns } if spin_payoff.should_spin() => {
+                        let caught = spin_until(until_ns, || input.has_samples());
+                        spin_payoff.record(caught);
+                        if caught {
                             input.drain_events();
                         }
                     }
+                    // Spinning does not pay here: wait for the event as `wait` does.
+                    HybridStep::Spin { .. } => wait_for(STOP_POLL),
                 }
             }
         }
