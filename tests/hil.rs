@@ -328,9 +328,11 @@ fn a_gripper_fault_is_a_named_abort_and_picks_resume() {
     );
 }
 
-/// Nothing moves the arm without both opt-ins, and never without RTDE.
+/// Nothing moves the arm without both opt-ins, and never without RTDE; a refused command
+/// starts nothing (no emulated controller, no service left behind).
 #[test]
 fn execution_needs_the_flag_and_the_switch() {
+    let iso = Isolation::new("optin");
     for (args, needle) in [
         (
             vec!["--robot", "rtde-emulator", "--execute"],
@@ -352,12 +354,14 @@ fn execution_needs_the_flag_and_the_switch() {
         let out = dynamo()
             .args(["hil", "--duration", "1"])
             .args(&args)
+            .args(iso.args())
             .output()
             .unwrap();
         assert_eq!(out.status.code(), Some(2), "{args:?}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{args:?}: {err}");
     }
+    iso.assert_clean();
 }
 
 /// Faults of the controller mid-run: a protective stop makes decisions robot_not_ready and

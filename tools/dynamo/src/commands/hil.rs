@@ -385,21 +385,8 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
     if cfg.robot.gripper == "epick-emulator" && a.robot != "rtde-emulator" {
         return bad_input("--gripper epick-emulator needs --robot rtde-emulator (its seal follows the emulated arm's push)");
     }
-    let stop = install_signal_flag()?;
-    let transport = Transport::from_config(&cfg)?;
-    let ctl_stop = Arc::new(AtomicBool::new(false));
-    let controller = if emulate_robot {
-        let (tx, rx) = std::sync::mpsc::channel();
-        let (transport, cfg2, s) = (transport.clone(), cfg.clone(), Arc::clone(&ctl_stop));
-        let h = std::thread::Builder::new()
-            .name("dynamo-ur-emulator".into())
-            .spawn(move || run_controller(&transport, &cfg2, &s, tx))?;
-        rx.recv_timeout(Duration::from_secs(10))
-            .map_err(|_| anyhow!("UR emulator did not start"))?;
-        Some(h)
-    } else {
-        None
-    };
+    // Every argument is checked before anything is started: a refused command leaves no
+    // service, thread or shared memory behind.
     let faults: Vec<(Fault, f64)> = a
         .faults
         .iter()
@@ -424,6 +411,21 @@ pub fn hil(a: HilArgs) -> Result<ExitCode> {
     if a.picks.is_some() && !execute {
         return bad_input("--picks: records executed picks; it needs --execute");
     }
+    let stop = install_signal_flag()?;
+    let transport = Transport::from_config(&cfg)?;
+    let ctl_stop = Arc::new(AtomicBool::new(false));
+    let controller = if emulate_robot {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (transport, cfg2, s) = (transport.clone(), cfg.clone(), Arc::clone(&ctl_stop));
+        let h = std::thread::Builder::new()
+            .name("dynamo-ur-emulator".into())
+            .spawn(move || run_controller(&transport, &cfg2, &s, tx))?;
+        rx.recv_timeout(Duration::from_secs(10))
+            .map_err(|_| anyhow!("UR emulator did not start"))?;
+        Some(h)
+    } else {
+        None
+    };
     // RTDE: the bridge (and, for rtde-emulator, the controller emulator it talks to).
     let rtde_emulator = match &rtde {
         Some(None) => Some(
