@@ -250,6 +250,12 @@ impl Recording {
         self.entries.is_empty()
     }
 
+    /// The depth and mask files of frame `i` (for tools that read them with other software).
+    pub fn files(&self, i: usize) -> (&Path, &Path) {
+        let e = &self.entries[i];
+        (&e.depth_path, &e.mask_path)
+    }
+
     /// Load frame `i`.
     pub fn load(&self, i: usize) -> Result<RecordedFrame, RecordingError> {
         let e = &self.entries[i];

@@ -140,31 +140,21 @@ fn write_replay(sample: &Path, target: u8, dir: &Path) -> Result<recording::Reco
     Ok(frame)
 }
 
-/// The first `depth_image*.npy` and its `segmask*.npy` of a DYNAMO-GRASP frame directory (the
-/// files the Python side loads).
+/// The first frame's depth and mask files, which the Python side loads with numpy: the
+/// original's `depth_image*.npy` / `segmask*.npy` pair (paired by [`Recording::open`]).
 fn dynamo_grasp_pair(dir: &Path) -> Result<(PathBuf, PathBuf)> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .with_context(|| format!("--sample {}", dir.display()))?
-        .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.starts_with("depth_image") && n.ends_with(".npy"))
-        .collect();
-    names.sort();
-    let Some(depth) = names.first() else {
+    let rec = Recording::open(dir, MetaOverrides::dynamo_grasp())
+        .with_context(|| format!("--sample {}", dir.display()))?;
+    let (depth, mask) = rec.files(0);
+    let npy = |p: &Path| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    if !(npy(depth) && npy(mask)) {
         bail!(
-            "--sample {}: no depth_image*.npy (the Python side reads the original's files)",
-            dir.display()
-        );
-    };
-    let mask = dir.join(depth.replacen("depth_image", "segmask", 1));
-    if !mask.is_file() {
-        bail!(
-            "--sample {}: {} has no {}",
+            "--sample {}: the Python side reads the original's depth_image*.npy and segmask*.npy, not {}",
             dir.display(),
-            depth,
-            mask.display()
+            depth.display()
         );
     }
-    Ok((dir.join(depth), mask))
+    Ok((depth.to_path_buf(), mask.to_path_buf()))
 }
 
 /// The ONNX file the Python side loads: `infer.model_path`, or the built-in model's bytes.
