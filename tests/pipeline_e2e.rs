@@ -138,10 +138,11 @@ fn shipped_model_grasps_lie_on_the_target() {
 /// Nor does any stage fault memory in again every frame: tract frees and allocates its ~3 MiB
 /// of tensors every run, which glibc's malloc by default hands back to the kernel and faults
 /// in again (~745 faults per frame on this VM); `pipeline.retain_freed_memory` (on by
-/// default) keeps them mapped. What may remain after the ten warm-up frames is one-time: a
-/// shared-memory sample slot first written late (a busy machine makes the publisher take
-/// another slot) faults its pages once, up to 256 for the 1 MiB crop tensor, so the bound is
-/// 100 per frame on average, far below the regression.
+/// default) keeps them mapped. Nor do the shared-memory segments: a sample slot first written
+/// or read after the warm-up (a busy machine makes the publisher take another slot) would
+/// fault its pages once, 256 for the 1 MiB crop tensor; the transport maps every page of
+/// each segment when it is created or first received from. Fewer than one fault per frame on
+/// average after the ten warm-up frames.
 #[test]
 fn no_stage_allocates_per_frame_beyond_the_loan() {
     for (scorer, exempt) in [("seal", None), ("model", Some("infer"))] {
@@ -162,7 +163,7 @@ fn no_stage_allocates_per_frame_beyond_the_loan() {
             assert!(per_frame.is_some(), "{name}: allocations not counted");
             let faults = s["page_faults_per_frame"].as_f64();
             assert!(
-                faults.is_some_and(|f| f < 100.0),
+                faults.is_some_and(|f| f < 1.0),
                 "{scorer}: stage {name} takes {faults:?} page faults per frame after warm-up"
             );
             if Some(name) == exempt {

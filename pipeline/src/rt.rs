@@ -168,3 +168,195 @@ pub fn set_allocation_counter(counter: fn() -> u64) {
 pub fn thread_allocations() -> Option<u64> {
     ALLOC_COUNTER.get().map(|f| f())
 }
+
+/// How a mapping will be accessed, for [`populate_mapping_containing`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// Only read (a subscriber's view of a publisher's segment).
+    Read,
+    /// Written (a publisher's own segment).
+    Write,
+}
+
+/// Why [`populate_mapping_containing`] could not map a segment's pages (plain data: built
+/// without allocating, as it may be on a stage's first frame).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PopulateError {
+    /// `/proc/self/maps` could not be opened (the errno).
+    #[error("opening /proc/self/maps failed (errno {0})")]
+    MapsUnreadable(i32),
+    /// No mapping of this process contains the address.
+    #[error("no mapping of this process contains {0:#x}")]
+    NotMapped(usize),
+    /// The kernel refused the madvise (the errno; EINVAL before Linux 5.14).
+    #[error("madvise(MADV_POPULATE) over {bytes} bytes failed (errno {errno}; needs Linux 5.14+)")]
+    Madvise {
+        /// The errno.
+        errno: i32,
+        /// The mapping's size.
+        bytes: usize,
+    },
+}
+
+/// Map every page of the memory mapping that contains `addr` now, so that no first touch of
+/// it faults later: a shared-memory segment's slots are written and read in whatever order
+/// the sample pool hands them out, and a slot first used after the warm-up would fault its
+/// pages on the hot path (256 faults for a 1 MiB crop tensor). Under `mlockall` the kernel
+/// does this already; without the privilege (this project's CI) this is what keeps the
+/// faults off. `madvise(MADV_POPULATE_READ / MADV_POPULATE_WRITE)` (Linux 5.14+): it maps
+/// the pages without changing their contents. Finds the mapping in `/proc/self/maps`, read
+/// through a stack buffer: no heap allocation. Returns the bytes populated.
+pub fn populate_mapping_containing(addr: usize, access: Access) -> Result<usize, PopulateError> {
+    let (start, end) = mapping_containing(addr)?;
+    let advice = match access {
+        Access::Read => libc::MADV_POPULATE_READ,
+        Access::Write => libc::MADV_POPULATE_WRITE,
+    };
+    // SAFETY: [start, end) is one whole mapping of this process; POPULATE only faults its
+    // pages in (no content change).
+    let rc = unsafe { libc::madvise(start as *mut libc::c_void, end - start, advice) };
+    if rc != 0 {
+        return Err(PopulateError::Madvise {
+            errno: last_errno(),
+            bytes: end - start,
+        });
+    }
+    Ok(end - start)
+}
+
+fn last_errno() -> i32 {
+    std::io::Error::last_os_error().raw_os_error().unwrap_or(0)
+}
+
+/// The `[start, end)` of this process's mapping that contains `addr`, from `/proc/self/maps`.
+fn mapping_containing(addr: usize) -> Result<(usize, usize), PopulateError> {
+    // SAFETY: a NUL-terminated path; the descriptor is closed below.
+    let fd = unsafe {
+        libc::open(
+            c"/proc/self/maps".as_ptr(),
+            libc::O_RDONLY | libc::O_CLOEXEC,
+        )
+    };
+    if fd < 0 {
+        return Err(PopulateError::MapsUnreadable(last_errno()));
+    }
+    let mut buf = [0u8; 4096];
+    let mut filled = 0;
+    let mut found = None;
+    loop {
+        // SAFETY: reading into the unfilled tail of our buffer.
+        let n = unsafe { libc::read(fd, buf[filled..].as_mut_ptr().cast(), buf.len() - filled) };
+        if n <= 0 {
+            break;
+        }
+        filled += n as usize;
+        // Every complete line in the buffer; the partial last one moves to the front.
+        let mut line_start = 0;
+        while let Some(nl) = buf[line_start..filled].iter().position(|&b| b == b'\n') {
+            if let Some(range) = maps_line_range(&buf[line_start..line_start + nl]) {
+                if range.0 <= addr && addr < range.1 {
+                    found = Some(range);
+                }
+            }
+            line_start += nl + 1;
+        }
+        if found.is_some() {
+            break;
+        }
+        if line_start == 0 && filled == buf.len() {
+            // One line longer than the buffer (a very long path): its range is at its start;
+            // keep that prefix and drop the rest of the path.
+            if let Some(range) = maps_line_range(&buf[..64]) {
+                if range.0 <= addr && addr < range.1 {
+                    found = Some(range);
+                    break;
+                }
+            }
+            buf[..64].fill(b' ');
+            filled = 64;
+            continue;
+        }
+        buf.copy_within(line_start..filled, 0);
+        filled -= line_start;
+    }
+    // SAFETY: our descriptor.
+    unsafe { libc::close(fd) };
+    found.ok_or(PopulateError::NotMapped(addr))
+}
+
+/// The address range at the start of a `/proc/<pid>/maps` line: `start-end perms ...`, hex.
+fn maps_line_range(line: &[u8]) -> Option<(usize, usize)> {
+    let range = line.split(|&b| b == b' ').next()?;
+    let dash = range.iter().position(|&b| b == b'-')?;
+    let hex = |s: &[u8]| usize::from_str_radix(std::str::from_utf8(s).ok()?, 16).ok();
+    Some((hex(&range[..dash])?, hex(&range[dash + 1..])?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn maps_lines_parse_to_their_ranges() {
+        let line =
+            b"7f3a1c000000-7f3a1c121000 rw-s 00000000 00:1a 1234  /dev/shm/iox2_x.publisher_data";
+        assert_eq!(
+            maps_line_range(line),
+            Some((0x7f3a1c000000, 0x7f3a1c121000))
+        );
+        assert_eq!(maps_line_range(b"garbage"), None);
+        assert_eq!(maps_line_range(b""), None);
+    }
+
+    const PAGES: usize = 64;
+    const LEN: usize = PAGES * 4096;
+
+    /// A fresh shared mapping (as iceoryx2's segments are), written page by page; returns the
+    /// page faults the writes took.
+    fn faults_writing_a_fresh_mapping(populate_first: bool) -> u64 {
+        // SAFETY: a fresh anonymous shared mapping we own and unmap below.
+        let p = unsafe {
+            libc::mmap(
+                core::ptr::null_mut(),
+                LEN,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            )
+        };
+        assert_ne!(p, libc::MAP_FAILED);
+        let base = p as usize;
+        if populate_first {
+            let populated = populate_mapping_containing(base + 5 * 4096 + 17, Access::Write)
+                .expect("populate the mapping");
+            assert_eq!(
+                populated, LEN,
+                "the whole mapping, not just the page touched"
+            );
+        }
+        let before = thread_page_faults();
+        for page in 0..PAGES {
+            // SAFETY: inside our mapping.
+            unsafe { core::ptr::write_volatile((base + page * 4096) as *mut u8, 1) };
+        }
+        let faults = thread_page_faults() - before;
+        // SAFETY: our mapping.
+        unsafe { libc::munmap(p, LEN) };
+        faults
+    }
+
+    #[test]
+    fn populating_a_fresh_shared_mapping_takes_its_faults_up_front() {
+        let cold = faults_writing_a_fresh_mapping(false);
+        let populated = faults_writing_a_fresh_mapping(true);
+        assert!(
+            cold >= PAGES as u64 / 2,
+            "{cold} faults writing {PAGES} fresh pages: the counter does not see them"
+        );
+        assert!(
+            populated < 4,
+            "{populated} page faults writing {PAGES} populated pages"
+        );
+    }
+}

@@ -498,6 +498,7 @@ where
         });
         let queueing_ns = enter.saturating_sub(in_header.publish_time_ns);
         thread.record(leave - enter, queueing_ns, e2e_sample, before);
+        input.populate_new_segments();
     }
     // Frames still waiting at the stop were delivered and will not be processed: count them
     // as dropped here (for the first stage of an external camera, the driver's last frames).

@@ -402,6 +402,7 @@ pub struct Transport {
     prefix: String,
     iox: iceoryx2::config::Config,
     camera: CameraCapacity,
+    populate: bool,
 }
 
 /// The camera edge's capacity a configuration asks for (`camera.max_width`, `max_height`,
@@ -449,6 +450,9 @@ impl Transport {
             prefix: service_prefix.to_string(),
             iox,
             camera: camera_capacity(&dynamo_rt_config::Config::default()),
+            populate: dynamo_rt_config::Config::default()
+                .pipeline
+                .populate_shared_memory,
         })
     }
 
@@ -458,7 +462,15 @@ impl Transport {
             &cfg.pipeline.service_prefix(),
             &cfg.pipeline.iceoryx2_file_prefix,
         )?
-        .with_camera_capacity(camera_capacity(cfg)))
+        .with_camera_capacity(camera_capacity(cfg))
+        .with_populated_segments(cfg.pipeline.populate_shared_memory))
+    }
+
+    /// Whether ports map every page of their shared-memory segments up front (on by default;
+    /// `pipeline.populate_shared_memory`, [`EdgeSubscriber::populate_new_segments`]).
+    pub fn with_populated_segments(mut self, populate: bool) -> Self {
+        self.populate = populate;
+        self
     }
 
     /// The size of the camera samples this transport's publishers loan (the default
@@ -566,6 +578,9 @@ impl Transport {
                 what: format!("publisher on {:?}", self.service_name(edge)),
                 detail: e,
             })?;
+        if self.populate {
+            populate_publisher_segment::<T>(&publisher, slice_len);
+        }
         let notifier = self
             .event(node, edge)?
             .notifier_builder()
@@ -628,9 +643,47 @@ impl Transport {
             subscriber,
             listener,
             tracker: RefCell::new(PublisherTrackers::new(&preexisting[..n])),
+            populated: RefCell::new(PopulatedSegments::default()),
+            unpopulated: Cell::new(0),
+            populate: self.populate,
             received: Cell::new(0),
             from_drivers: edge.from_drivers,
         })
+    }
+}
+
+/// Map every page of a new publisher's data segment before the first frame
+/// ([`crate::rt::populate_mapping_containing`]): the pool hands its slots out in no fixed
+/// order, and one first written after the warm-up would fault all its pages on the hot path.
+/// Best effort: where the kernel cannot (before Linux 5.14), the faults stay where they were,
+/// visible in the run table's `faults/f`.
+fn populate_publisher_segment<T: EdgePayload + ?Sized>(
+    publisher: &Publisher<Ipc, T::Wire, FrameHeader>,
+    slice_len: usize,
+) {
+    if let Ok(mut probe) = T::Wire::loan(publisher, slice_len) {
+        let addr = (T::Wire::payload_mut(&mut probe) as *mut T::Wire).cast::<u8>() as usize;
+        drop(probe); // unsent: back to the pool
+        let _ = crate::rt::populate_mapping_containing(addr, crate::rt::Access::Write);
+    }
+}
+
+/// The publishers whose data segments a subscriber has populated (see [`EdgeSubscriber`]).
+#[derive(Debug, Default)]
+struct PopulatedSegments {
+    publishers: [u128; TRACKED_PUBLISHERS],
+    next: usize,
+}
+
+impl PopulatedSegments {
+    /// True once per publisher (while at most [`TRACKED_PUBLISHERS`] alternate).
+    fn first_from(&mut self, publisher: u128) -> bool {
+        if self.publishers.contains(&publisher) {
+            return false;
+        }
+        self.publishers[self.next] = publisher;
+        self.next = (self.next + 1) % TRACKED_PUBLISHERS;
+        true
     }
 }
 
@@ -890,6 +943,11 @@ pub struct EdgeSubscriber<T: EdgePayload + ?Sized> {
     subscriber: Subscriber<Ipc, T::Wire, FrameHeader>,
     listener: Listener<Ipc>,
     tracker: RefCell<PublisherTrackers>,
+    populated: RefCell<PopulatedSegments>,
+    /// An address in the segment of a publisher first received from, not yet populated (0:
+    /// none).
+    unpopulated: Cell<usize>,
+    populate: bool,
     received: Cell<u64>,
     from_drivers: bool,
 }
@@ -897,6 +955,12 @@ pub struct EdgeSubscriber<T: EdgePayload + ?Sized> {
 impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
     fn observe(&self, sample: &InSample<T>) {
         let publisher = sample.header().publisher_id().value();
+        if self.populate && self.populated.borrow_mut().first_from(publisher) {
+            // The first sample of a publisher: its segment was just mapped here. Remember
+            // where, for [`EdgeSubscriber::populate_new_segments`] after the frame.
+            let addr = (T::Wire::payload(sample) as *const T::Wire).cast::<u8>() as usize;
+            self.unpopulated.set(addr);
+        }
         let mut header = *sample.user_header();
         // Gaps are counted per publisher on what it numbers itself: a driver its camera
         // sequence (its loss counter is not ours to trust), the pipeline's publishers their
@@ -934,6 +998,18 @@ impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
                     })
                 }
             }
+        }
+    }
+
+    /// Map every page of the segment of a publisher this subscriber took its first sample
+    /// from ([`crate::rt::populate_mapping_containing`]), so that no slot of it faults when
+    /// first read later; a no-op otherwise. A stage calls it after the frame is sent: the
+    /// few milliseconds it takes (a 55 MB camera segment here) fall between frames, once per
+    /// publisher. Best effort, as for publishers.
+    pub fn populate_new_segments(&self) {
+        let addr = self.unpopulated.replace(0);
+        if addr != 0 {
+            let _ = crate::rt::populate_mapping_containing(addr, crate::rt::Access::Read);
         }
     }
 

@@ -105,6 +105,11 @@ pub struct PipelineConfig {
     /// buffers a library frees and allocates again every frame (tract's tensors) reuse pages
     /// already mapped instead of faulting fresh zeroed ones in on every frame.
     pub retain_freed_memory: bool,
+    /// Map every page of each shared-memory segment when the transport first meets it (a
+    /// publisher's own at creation, a publisher's on the first sample taken from it), so
+    /// that a sample slot first used late does not fault its pages on the hot path. Costs
+    /// the segments' full size in resident memory (what `mlockall` costs too).
+    pub populate_shared_memory: bool,
     /// Fail at start-up when pinning, SCHED_FIFO or mlockall are not permitted (else warn).
     pub require_rt: bool,
 }
@@ -119,6 +124,7 @@ impl Default for PipelineConfig {
             end_to_end_budget_us: 33_000,
             mlockall: false,
             retain_freed_memory: true,
+            populate_shared_memory: true,
             require_rt: false,
         }
     }
