@@ -6,7 +6,11 @@
 Loss (`--loss`): `lymax`, the thesis' L_Ymax, the mean squared error over the `--top-k` (15)
 labelled pixels the network currently scores highest, per sample, plus `--all-weight` times
 the MSE over every labelled pixel (0 = pure L_Ymax); `mse`, the plain MSE over every labelled
-pixel (the thesis' "Dyn w/ MSR" ablation). Labels (`--labels`): `penalty`, the dataset's
+pixel (the thesis' "Dyn w/ MSR" ablation). `--mse-warmup-epochs N` trains the first N epochs
+with the plain MSE and the rest with `--loss`: L_Ymax follows the network's own ranking, which
+is noise at the start of training; a warm start with the dense MSE gradient gives it a ranking
+to refine (same epochs, optimiser and schedule as one run of either loss; an experiment, not
+the shipped recipe: docs/results/warm-start/). Labels (`--labels`): `penalty`, the dataset's
 (a success scores 1 - p_move); `no-penalty`, every success 1. The thesis' "Dyn w/o PEN"
 "further removes" the penalty from "Dyn w/ MSR": `--loss mse --labels no-penalty`.
 `original`: the original's preprocessing, which also scores a timed-out push in contact by the
@@ -186,6 +190,8 @@ def main() -> int:
     ap.add_argument("--top-k", type=int, default=15)
     ap.add_argument("--all-weight", type=float, default=0.25)
     ap.add_argument("--loss", default="lymax", choices=["lymax", "mse"])
+    ap.add_argument("--mse-warmup-epochs", type=int, default=0,
+                    help="train the first N epochs with the plain MSE, then with --loss")
     ap.add_argument("--labels", default="penalty", choices=list(dataset.LABELS))
     ap.add_argument("--outputs", type=int, default=1, choices=[1, 3], help="3: GRASP-OPT (angle maps)")
     ap.add_argument("--angle-weight", type=float, default=1.0, help="GRASP-OPT: weight of the angle MSE")
@@ -236,8 +242,12 @@ def main() -> int:
 
         net = DistributedDataParallel(model, device_ids=[torch.device(device).index] if "cuda" in device else None)
 
+    if not 0 <= args.mse_warmup_epochs <= args.epochs:
+        ap.error(f"--mse-warmup-epochs {args.mse_warmup_epochs}: must be within 0..--epochs ({args.epochs})")
+    epoch_now = 0
+
     def affordance_objective(pred, label):
-        if args.loss == "mse":
+        if args.loss == "mse" or epoch_now < args.mse_warmup_epochs:
             return mse_all(pred, label)
         return l_ymax(pred, label, args.top_k, args.all_weight)
 
@@ -255,6 +265,7 @@ def main() -> int:
     curve = []
     train_start = time.time()
     for epoch in range(args.epochs):
+        epoch_now = epoch
         model.train()
         perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
         total, batches = 0.0, 0
@@ -281,7 +292,8 @@ def main() -> int:
         with torch.no_grad():
             val_loss = float(l_ymax(torch.from_numpy(pa), torch.from_numpy(ya), args.top_k, 0.0))
         q = pick_quality(pa, ya)
-        point = {"epoch": epoch + 1, "train_loss": total / max(batches, 1), "val_l_ymax": val_loss,
+        epoch_loss = "mse" if epoch < args.mse_warmup_epochs else args.loss
+        point = {"epoch": epoch + 1, "loss": epoch_loss, "train_loss": total / max(batches, 1), "val_l_ymax": val_loss,
                  "val_pick_quality": q, "epoch_s": time.time() - e0}
         extra = ""
         if args.outputs == 3:
@@ -289,7 +301,7 @@ def main() -> int:
                 point["val_angle_mse"] = float(angle_mse(torch.from_numpy(pv[:, 1:3]), torch.from_numpy(y[va][:, 1:3])))
             extra = f" val angle MSE {point['val_angle_mse']:.4f} rad^2"
         curve.append(point)
-        print(f"epoch {epoch + 1}/{args.epochs} train {total / max(batches, 1):.4f} val L_Ymax {val_loss:.4f} "
+        print(f"epoch {epoch + 1}/{args.epochs} ({epoch_loss}) train {total / max(batches, 1):.4f} val L_Ymax {val_loss:.4f} "
               f"val top-1 pick label {q:.3f}{extra} ({time.time() - e0:.0f} s)", flush=True)
     train_s = time.time() - train_start
     if world > 1:
@@ -314,6 +326,7 @@ def main() -> int:
     torch.save(model.state_dict(), weights)
     report = {
         "arch": args.arch, "width": args.width, "loss": args.loss, "labels": args.labels, "ranks": world,
+        "mse_warmup_epochs": args.mse_warmup_epochs,
         "args": {k: str(v) for k, v in vars(args).items()},
         "parameters": sum(p.numel() for p in model.parameters()), "macs": models.macs(model),
         "scenes": len(x), "train_scenes": len(tr), "val_scenes": len(va),
