@@ -156,6 +156,7 @@ fn doctor_reports_and_fails_on_what_is_missing() {
         "SCHED_FIFO",
         "memory locking",
         "malloc keeps freed memory",
+        "shared memory mapped up front",
         "CPUs",
         "CPU isolation",
         "/dev/shm",

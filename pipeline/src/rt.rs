@@ -224,6 +224,32 @@ pub fn populate_mapping_containing(addr: usize, access: Access) -> Result<usize,
     Ok(end - start)
 }
 
+/// Whether this kernel can populate a shared mapping up front (what
+/// [`populate_mapping_containing`] needs): tried on one fresh page. `dynamo doctor` reports it.
+pub fn can_populate_shared_memory() -> Result<(), PopulateError> {
+    // SAFETY: a fresh one-page anonymous shared mapping, unmapped below.
+    let p = unsafe {
+        libc::mmap(
+            core::ptr::null_mut(),
+            4096,
+            libc::PROT_READ | libc::PROT_WRITE,
+            libc::MAP_SHARED | libc::MAP_ANONYMOUS,
+            -1,
+            0,
+        )
+    };
+    if p == libc::MAP_FAILED {
+        return Err(PopulateError::Madvise {
+            errno: last_errno(),
+            bytes: 4096,
+        });
+    }
+    let result = populate_mapping_containing(p as usize, Access::Write).map(|_| ());
+    // SAFETY: our mapping.
+    unsafe { libc::munmap(p, 4096) };
+    result
+}
+
 fn last_errno() -> i32 {
     std::io::Error::last_os_error().raw_os_error().unwrap_or(0)
 }
@@ -349,11 +375,20 @@ mod tests {
     #[test]
     fn populating_a_fresh_shared_mapping_takes_its_faults_up_front() {
         let cold = faults_writing_a_fresh_mapping(false);
-        let populated = faults_writing_a_fresh_mapping(true);
         assert!(
             cold >= PAGES as u64 / 2,
             "{cold} faults writing {PAGES} fresh pages: the counter does not see them"
         );
+        if let Err(PopulateError::Madvise {
+            errno: libc::EINVAL,
+            ..
+        }) = can_populate_shared_memory()
+        {
+            // A kernel before 5.14: the pipeline runs without (a `dynamo doctor` warning).
+            eprintln!("skipped: this kernel has no MADV_POPULATE (Linux 5.14+)");
+            return;
+        }
+        let populated = faults_writing_a_fresh_mapping(true);
         assert!(
             populated < 4,
             "{populated} page faults writing {PAGES} populated pages"

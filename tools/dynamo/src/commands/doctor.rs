@@ -147,6 +147,27 @@ pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
                buffers fault in again on every frame"
             .into(),
     });
+    let populate = dynamo_pipeline::rt::can_populate_shared_memory();
+    checks.push(Check {
+        what: "shared memory mapped up front (pipeline.populate_shared_memory)".into(),
+        found: format!(
+            "{}; populate_shared_memory = {}",
+            match &populate {
+                Ok(()) => "madvise(MADV_POPULATE_WRITE) works".to_string(),
+                Err(e) => e.to_string(),
+            },
+            cfg.pipeline.populate_shared_memory
+        ),
+        status: if populate.is_ok() && cfg.pipeline.populate_shared_memory {
+            "ok"
+        } else {
+            "warn"
+        },
+        hint:
+            "Linux 5.14+ and pipeline.populate_shared_memory = true (the default): else a sample \
+               slot first used late faults its pages on the hot path (or use mlockall)"
+                .into(),
+    });
     let cpus = dynamo_rt_config::available_cpus();
     let pinned: Vec<String> = cfg
         .stages
