@@ -334,6 +334,47 @@ mod tests {
         assert_eq!(maps_line_range(b""), None);
     }
 
+    #[test]
+    fn a_mapping_whose_maps_line_outgrows_the_buffer_is_found() {
+        // A file mapped under a ~4000-character path: its /proc/self/maps line is longer than
+        // the 4 KiB read buffer, and the mapping must still be found by its range.
+        let mut dir = std::env::temp_dir().join(format!("dynamo_rt_maps_{}", std::process::id()));
+        let root = dir.clone();
+        while dir.as_os_str().len() < 3900 {
+            dir.push("d".repeat(200));
+        }
+        std::fs::create_dir_all(&dir).unwrap();
+        // The file name pads the path to 4080 characters (PATH_MAX is 4096).
+        let name_len = 4080 - dir.as_os_str().len() - 1;
+        let path = dir.join("s".repeat(name_len));
+        std::fs::write(&path, vec![0u8; 3 * 4096]).unwrap();
+        let file = std::fs::File::open(&path).unwrap();
+        use std::os::fd::AsRawFd;
+        // SAFETY: a fresh read-only shared mapping of our file, unmapped below.
+        let p = unsafe {
+            libc::mmap(
+                core::ptr::null_mut(),
+                3 * 4096,
+                libc::PROT_READ,
+                libc::MAP_SHARED,
+                file.as_raw_fd(),
+                0,
+            )
+        };
+        assert_ne!(p, libc::MAP_FAILED);
+        let maps = std::fs::read_to_string("/proc/self/maps").unwrap();
+        let long = maps
+            .lines()
+            .find(|l| l.ends_with(path.to_str().unwrap()))
+            .is_some_and(|l| l.len() > 4096);
+        let found = mapping_containing(p as usize + 4096 + 5);
+        // SAFETY: our mapping.
+        unsafe { libc::munmap(p, 3 * 4096) };
+        std::fs::remove_dir_all(&root).unwrap();
+        assert!(long, "the maps line is not longer than the read buffer");
+        assert_eq!(found, Ok((p as usize, p as usize + 3 * 4096)));
+    }
+
     const PAGES: usize = 64;
     const LEN: usize = PAGES * 4096;
 
