@@ -182,6 +182,9 @@ pub enum Access {
 /// without allocating, as it may be on a stage's first frame).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum PopulateError {
+    /// The probe's one-page mapping could not be made (the errno; [`can_populate_shared_memory`]).
+    #[error("mapping a probe page failed (errno {0})")]
+    ProbeMapping(i32),
     /// `/proc/self/maps` could not be opened (the errno).
     #[error("opening /proc/self/maps failed (errno {0})")]
     MapsUnreadable(i32),
@@ -239,10 +242,7 @@ pub fn can_populate_shared_memory() -> Result<(), PopulateError> {
         )
     };
     if p == libc::MAP_FAILED {
-        return Err(PopulateError::Madvise {
-            errno: last_errno(),
-            bytes: 4096,
-        });
+        return Err(PopulateError::ProbeMapping(last_errno()));
     }
     let result = populate_mapping_containing(p as usize, Access::Write).map(|_| ());
     // SAFETY: our mapping.

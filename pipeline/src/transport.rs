@@ -643,7 +643,6 @@ impl Transport {
             subscriber,
             listener,
             tracker: RefCell::new(PublisherTrackers::new(&preexisting[..n])),
-            populated: RefCell::new(PopulatedSegments::default()),
             unpopulated: Cell::new(0),
             populate: self.populate,
             received: Cell::new(0),
@@ -665,25 +664,6 @@ fn populate_publisher_segment<T: EdgePayload + ?Sized>(
         let addr = (T::Wire::payload_mut(&mut probe) as *mut T::Wire).cast::<u8>() as usize;
         drop(probe); // unsent: back to the pool
         let _ = crate::rt::populate_mapping_containing(addr, crate::rt::Access::Write);
-    }
-}
-
-/// The publishers whose data segments a subscriber has populated (see [`EdgeSubscriber`]).
-#[derive(Debug, Default)]
-struct PopulatedSegments {
-    publishers: [u128; TRACKED_PUBLISHERS],
-    next: usize,
-}
-
-impl PopulatedSegments {
-    /// True once per publisher (while at most [`TRACKED_PUBLISHERS`] alternate).
-    fn first_from(&mut self, publisher: u128) -> bool {
-        if self.publishers.contains(&publisher) {
-            return false;
-        }
-        self.publishers[self.next] = publisher;
-        self.next = (self.next + 1) % TRACKED_PUBLISHERS;
-        true
     }
 }
 
@@ -842,10 +822,18 @@ impl PublisherTrackers {
     /// downstream edges `camera` carries the sample's camera sequence and upstream loss
     /// count: when a new publisher takes over (a restarted stage), the frames between the
     /// last one of its predecessor and its first were lost in the restart, net of what
-    /// upstream counted (as one tracker over the camera numbers would count them).
-    pub fn observe(&mut self, publisher: u128, header: &FrameHeader, camera: Option<(u64, u64)>) {
+    /// upstream counted (as one tracker over the camera numbers would count them). Returns
+    /// whether `publisher` took a slot with this sample (its first one, or its first since
+    /// more than [`TRACKED_PUBLISHERS`] others pushed it out).
+    pub fn observe(
+        &mut self,
+        publisher: u128,
+        header: &FrameHeader,
+        camera: Option<(u64, u64)>,
+    ) -> bool {
         self.seen += 1;
         let now = self.seen;
+        let mut new_publisher = false;
         let idx = match self
             .slots
             .iter()
@@ -896,6 +884,7 @@ impl PublisherTrackers {
                     ..Default::default()
                 };
                 self.slots[i] = Some((publisher, tracker, now));
+                new_publisher = true;
                 i
             }
         };
@@ -906,6 +895,7 @@ impl PublisherTrackers {
         if camera.is_some() {
             self.last_camera = camera;
         }
+        new_publisher
     }
 
     /// Count `n` frames as lost on this edge.
@@ -943,7 +933,6 @@ pub struct EdgeSubscriber<T: EdgePayload + ?Sized> {
     subscriber: Subscriber<Ipc, T::Wire, FrameHeader>,
     listener: Listener<Ipc>,
     tracker: RefCell<PublisherTrackers>,
-    populated: RefCell<PopulatedSegments>,
     /// An address in the segment of a publisher first received from, not yet populated (0:
     /// none).
     unpopulated: Cell<usize>,
@@ -955,12 +944,6 @@ pub struct EdgeSubscriber<T: EdgePayload + ?Sized> {
 impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
     fn observe(&self, sample: &InSample<T>) {
         let publisher = sample.header().publisher_id().value();
-        if self.populate && self.populated.borrow_mut().first_from(publisher) {
-            // The first sample of a publisher: its segment was just mapped here. Remember
-            // where, for [`EdgeSubscriber::populate_new_segments`] after the frame.
-            let addr = (T::Wire::payload(sample) as *const T::Wire).cast::<u8>() as usize;
-            self.unpopulated.set(addr);
-        }
         let mut header = *sample.user_header();
         // Gaps are counted per publisher on what it numbers itself: a driver its camera
         // sequence (its loss counter is not ours to trust), the pipeline's publishers their
@@ -970,9 +953,16 @@ impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
             header.sequence = u64::from(header.edge_sequence);
         }
         header.frames_lost_upstream = 0;
-        self.tracker
+        let new_publisher = self
+            .tracker
             .borrow_mut()
             .observe(publisher, &header, camera);
+        if self.populate && new_publisher {
+            // The first sample of a publisher: its segment was just mapped here. Remember
+            // where, for [`EdgeSubscriber::populate_new_segments`] after the frame.
+            let addr = (T::Wire::payload(sample) as *const T::Wire).cast::<u8>() as usize;
+            self.unpopulated.set(addr);
+        }
         self.received.set(self.received.get() + 1);
     }
 
@@ -1109,14 +1099,18 @@ mod tests {
         // A driver at 100.. and a second one from 0, alternating: no gap is invented, the
         // second publisher is one restart, and a frame each one lost is counted once.
         let mut t = PublisherTrackers::new(&[1]);
+        let mut first_samples = Vec::new();
         for i in 0..10u64 {
-            if i != 4 {
-                t.observe(1, &h(100 + i, 0), None);
+            if i != 4 && t.observe(1, &h(100 + i, 0), None) {
+                first_samples.push((1, i));
             }
-            if i != 7 {
-                t.observe(2, &h(i, 0), None);
+            if i != 7 && t.observe(2, &h(i, 0), None) {
+                first_samples.push((2, i));
             }
         }
+        // Each publisher's first sample is reported once (the subscriber populates its
+        // segment then).
+        assert_eq!(first_samples, [(1, 0), (2, 0)]);
         assert_eq!(t.drops(), 2);
         assert_eq!(t.restarts(), 1);
         t.add_drops(3);
