@@ -244,10 +244,10 @@ def main() -> int:
 
     if not 0 <= args.mse_warmup_epochs <= args.epochs:
         ap.error(f"--mse-warmup-epochs {args.mse_warmup_epochs}: must be within 0..--epochs ({args.epochs})")
-    epoch_now = 0
+    epoch_loss = args.loss  # this epoch's affordance loss, set at the start of each epoch
 
     def affordance_objective(pred, label):
-        if args.loss == "mse" or epoch_now < args.mse_warmup_epochs:
+        if epoch_loss == "mse":
             return mse_all(pred, label)
         return l_ymax(pred, label, args.top_k, args.all_weight)
 
@@ -265,7 +265,7 @@ def main() -> int:
     curve = []
     train_start = time.time()
     for epoch in range(args.epochs):
-        epoch_now = epoch
+        epoch_loss = "mse" if epoch < args.mse_warmup_epochs else args.loss
         model.train()
         perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
         total, batches = 0.0, 0
@@ -292,7 +292,6 @@ def main() -> int:
         with torch.no_grad():
             val_loss = float(l_ymax(torch.from_numpy(pa), torch.from_numpy(ya), args.top_k, 0.0))
         q = pick_quality(pa, ya)
-        epoch_loss = "mse" if epoch < args.mse_warmup_epochs else args.loss
         point = {"epoch": epoch + 1, "loss": epoch_loss, "train_loss": total / max(batches, 1), "val_l_ymax": val_loss,
                  "val_pick_quality": q, "epoch_s": time.time() - e0}
         extra = ""
