@@ -211,11 +211,19 @@ pub enum PopulateError {
 /// through a stack buffer: no heap allocation. Returns the bytes populated.
 pub fn populate_mapping_containing(addr: usize, access: Access) -> Result<usize, PopulateError> {
     let (start, end) = mapping_containing(addr)?;
+    populate_range(start, end, access)?;
+    Ok(end - start)
+}
+
+/// Map the pages of `[start, end)`, part of one mapping of this process (page-aligned
+/// `start`), as [`populate_mapping_containing`] does for a whole one: callers that must not
+/// block long populate a large mapping a piece at a time.
+pub fn populate_range(start: usize, end: usize, access: Access) -> Result<(), PopulateError> {
     let advice = match access {
         Access::Read => libc::MADV_POPULATE_READ,
         Access::Write => libc::MADV_POPULATE_WRITE,
     };
-    // SAFETY: [start, end) is one whole mapping of this process; POPULATE only faults its
+    // SAFETY: [start, end) lies in one mapping of this process; POPULATE only faults its
     // pages in (no content change).
     let rc = unsafe { libc::madvise(start as *mut libc::c_void, end - start, advice) };
     if rc != 0 {
@@ -224,7 +232,7 @@ pub fn populate_mapping_containing(addr: usize, access: Access) -> Result<usize,
             bytes: end - start,
         });
     }
-    Ok(end - start)
+    Ok(())
 }
 
 /// Whether this kernel can populate a shared mapping up front (what
@@ -254,8 +262,9 @@ fn last_errno() -> i32 {
     std::io::Error::last_os_error().raw_os_error().unwrap_or(0)
 }
 
-/// The `[start, end)` of this process's mapping that contains `addr`, from `/proc/self/maps`.
-fn mapping_containing(addr: usize) -> Result<(usize, usize), PopulateError> {
+/// The `[start, end)` of this process's mapping that contains `addr`, from `/proc/self/maps`
+/// read through a stack buffer (no heap allocation).
+pub fn mapping_containing(addr: usize) -> Result<(usize, usize), PopulateError> {
     // SAFETY: a NUL-terminated path; the descriptor is closed below.
     let fd = unsafe {
         libc::open(

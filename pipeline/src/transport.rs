@@ -643,7 +643,7 @@ impl Transport {
             subscriber,
             listener,
             tracker: RefCell::new(PublisherTrackers::new(&preexisting[..n])),
-            unpopulated: Cell::new(0),
+            unpopulated: Cell::new(Unpopulated::Nothing),
             populate: self.populate,
             received: Cell::new(0),
             from_drivers: edge.from_drivers,
@@ -665,6 +665,22 @@ fn populate_publisher_segment<T: EdgePayload + ?Sized>(
         drop(probe); // unsent: back to the pool
         let _ = crate::rt::populate_mapping_containing(addr, crate::rt::Access::Write);
     }
+}
+
+/// The most of a publisher's segment a subscriber populates between two frames
+/// ([`EdgeSubscriber::populate_new_segments`]): 8 MiB, ~1-2 ms here; the camera's 55 MB
+/// segment takes seven frames.
+pub const POPULATE_STEP_BYTES: usize = 8 << 20;
+
+/// A subscriber's progress populating a new publisher's segment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Unpopulated {
+    /// Nothing left.
+    Nothing,
+    /// An address in the segment, whose mapping is still to be looked up.
+    Pending(usize),
+    /// `[start, end)` of the mapping still to populate.
+    Range(usize, usize),
 }
 
 /// Sending side of an edge.
@@ -933,9 +949,9 @@ pub struct EdgeSubscriber<T: EdgePayload + ?Sized> {
     subscriber: Subscriber<Ipc, T::Wire, FrameHeader>,
     listener: Listener<Ipc>,
     tracker: RefCell<PublisherTrackers>,
-    /// An address in the segment of a publisher first received from, not yet populated (0:
-    /// none).
-    unpopulated: Cell<usize>,
+    /// What is left to populate of the segment of a publisher first received from:
+    /// `Pending(addr)` until its mapping is looked up, then the range left.
+    unpopulated: Cell<Unpopulated>,
     populate: bool,
     received: Cell<u64>,
     from_drivers: bool,
@@ -961,7 +977,7 @@ impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
             // The first sample of a publisher: its segment was just mapped here. Remember
             // where, for [`EdgeSubscriber::populate_new_segments`] after the frame.
             let addr = (T::Wire::payload(sample) as *const T::Wire).cast::<u8>() as usize;
-            self.unpopulated.set(addr);
+            self.unpopulated.set(Unpopulated::Pending(addr));
         }
         self.received.set(self.received.get() + 1);
     }
@@ -991,16 +1007,29 @@ impl<T: EdgePayload + ?Sized> EdgeSubscriber<T> {
         }
     }
 
-    /// Map every page of the segment of a publisher this subscriber took its first sample
-    /// from ([`crate::rt::populate_mapping_containing`]), so that no slot of it faults when
-    /// first read later; a no-op otherwise. A stage calls it after the frame is sent: the
-    /// few milliseconds it takes (a 55 MB camera segment here) fall between frames, once per
-    /// publisher. Best effort, as for publishers.
+    /// Map the pages of the segment of a publisher this subscriber took its first sample
+    /// from ([`crate::rt::populate_range`]), so that no slot of it faults when first read
+    /// later; a no-op once done. A stage calls it after each frame is sent, and each call maps
+    /// at most [`POPULATE_STEP_BYTES`]: a whole camera segment (55 MB here) at once took the
+    /// stage 8-16 ms, and under load long enough for the next frame to wait behind a newer one
+    /// and be dropped. Best effort, as for publishers.
     pub fn populate_new_segments(&self) {
-        let addr = self.unpopulated.replace(0);
-        if addr != 0 {
-            let _ = crate::rt::populate_mapping_containing(addr, crate::rt::Access::Read);
-        }
+        let (start, end) = match self.unpopulated.get() {
+            Unpopulated::Nothing => return,
+            Unpopulated::Pending(addr) => match crate::rt::mapping_containing(addr) {
+                Ok(range) => range,
+                Err(_) => return self.unpopulated.set(Unpopulated::Nothing),
+            },
+            Unpopulated::Range(start, end) => (start, end),
+        };
+        let step_end = end.min(start + POPULATE_STEP_BYTES);
+        let done = crate::rt::populate_range(start, step_end, crate::rt::Access::Read).is_err()
+            || step_end == end;
+        self.unpopulated.set(if done {
+            Unpopulated::Nothing
+        } else {
+            Unpopulated::Range(step_end, end)
+        });
     }
 
     /// The oldest waiting sample (in-order consumption, for recorders and joins).
