@@ -16,6 +16,7 @@
 pub mod graph;
 pub mod latency;
 pub mod poll;
+pub mod pool_alloc;
 pub mod rt;
 pub mod runtime;
 pub mod stats;

@@ -154,7 +154,7 @@ pub fn thread_cpu_time_ns() -> u64 {
 }
 
 /// Source of a per-thread allocation counter (installed by a binary that wraps the global
-/// allocator; see `tools/dynamo/src/alloc_count.rs`). Without one, allocation counts read 0
+/// allocator, as the `dynamo` binary installs [`crate::pool_alloc::PoolAllocator`]). Without one, allocation counts read 0
 /// and are reported as unknown.
 static ALLOC_COUNTER: std::sync::OnceLock<fn() -> u64> = std::sync::OnceLock::new();
 
@@ -163,10 +163,26 @@ pub fn set_allocation_counter(counter: fn() -> u64) {
     let _ = ALLOC_COUNTER.set(counter);
 }
 
-/// Heap allocations made by the calling thread so far, if a counter is installed.
+/// Heap allocations the calling thread made through the system allocator so far, if a
+/// counter is installed.
 #[inline]
 pub fn thread_allocations() -> Option<u64> {
     ALLOC_COUNTER.get().map(|f| f())
+}
+
+/// Source of the per-thread count of allocations served by the thread's hot-path pool
+/// ([`crate::pool_alloc`]).
+static POOLED_COUNTER: std::sync::OnceLock<fn() -> u64> = std::sync::OnceLock::new();
+
+/// Install the per-thread pooled-allocation counter (once, at start-up).
+pub fn set_pooled_allocation_counter(counter: fn() -> u64) {
+    let _ = POOLED_COUNTER.set(counter);
+}
+
+/// Allocations the calling thread's hot-path pool served so far, if a counter is installed.
+#[inline]
+pub fn thread_pooled_allocations() -> Option<u64> {
+    POOLED_COUNTER.get().map(|f| f())
 }
 
 /// How a mapping will be accessed, for [`populate_mapping_containing`].
@@ -258,7 +274,7 @@ pub fn can_populate_shared_memory() -> Result<(), PopulateError> {
     result
 }
 
-fn last_errno() -> i32 {
+pub(crate) fn last_errno() -> i32 {
     std::io::Error::last_os_error().raw_os_error().unwrap_or(0)
 }
 
