@@ -129,31 +129,34 @@ fn shipped_model_grasps_lie_on_the_target() {
     grasps_lie_on_target("model");
 }
 
-/// In steady state no stage allocates on its hot path beyond iceoryx2 0.10's loan, which
-/// allocates one `Rc` per loaned sample (iceoryx2-cal `arc_sync_policy/single_threaded.rs`,
-/// reported upstream; docs/performance.md): 1.0 per frame, counted by the `dynamo` binary's
-/// allocator from the first frame on. The reach stage's trajectory included (ruckig with six
-/// compile-time joints). With the learned model, inference adds tract's per-run tensors.
+/// In steady state no stage's hot path reaches the system allocator: what the libraries
+/// allocate inside their calls (iceoryx2 0.10 one `Rc` per loaned sample, tract its per-run
+/// tensors; docs/performance.md) is served by the stage thread's hot-path pool
+/// (`pipeline/src/pool_alloc.rs`), counted apart: 1.0 per frame on every stage, more on
+/// inference with the learned model. A stage without a pool (`pool_kib = 0`, here the
+/// cluster stage) shows the loan reaching the system allocator again, counted by the same
+/// `dynamo` binary's allocator from the first frame on.
 ///
 /// Nor does any stage fault memory in again every frame: tract frees and allocates its ~3 MiB
 /// of tensors every run, which glibc's malloc by default hands back to the kernel and faults
-/// in again (~745 faults per frame on this VM); `pipeline.retain_freed_memory` (on by
-/// default) keeps them mapped. Nor do the shared-memory segments: a sample slot first written
-/// or read after the warm-up (a busy machine makes the publisher take another slot) would
-/// fault its pages once, 256 for the 1 MiB crop tensor; the transport maps every page of
-/// each segment when it is created or first received from. Fewer than one fault per frame on
-/// average after the ten warm-up frames; inference with the learned model below 20: tract's
-/// heap sometimes grows once more after the warm-up (64-522 fresh pages in some 300-frame runs
-/// here, 0.2-1.8 per frame), which is far from the 745 per frame of the regression.
+/// in again (~745 faults per frame on this VM); the pool (and `pipeline.retain_freed_memory`
+/// for the system allocator) keeps them mapped. Nor do the shared-memory segments: a sample
+/// slot first written or read after the warm-up (a busy machine makes the publisher take
+/// another slot) would fault its pages once, 256 for the 1 MiB crop tensor; the transport maps
+/// every page of each segment when it is created or first received from. Fewer than one
+/// fault per frame on average after the ten warm-up frames; inference with the learned model
+/// below 20 (tract's heap grew once more after the warm-up in some runs before the pool:
+/// 64-522 fresh pages in 300 frames), far from the 745 per frame of the regression.
 #[test]
-fn no_stage_allocates_per_frame_beyond_the_loan() {
-    for (scorer, exempt) in [("seal", None), ("model", Some("infer"))] {
+fn no_stage_reaches_the_system_allocator_per_frame() {
+    for (scorer, learned) in [("seal", None), ("model", Some("infer"))] {
         let iso = Isolation::new(&format!("allocs_{scorer}"));
         let mut args: Vec<String> = ["run", "--frames", "40", "--json", "--set"]
             .iter()
             .map(|s| s.to_string())
             .collect();
         args.push(format!("infer.scorer=\"{scorer}\""));
+        args.extend(["--set".to_string(), "stages.cluster.pool_kib=0".to_string()]);
         args.extend(iso.args());
         args.extend(quick_scene_args());
         let v = run_json(&args);
@@ -161,25 +164,33 @@ fn no_stage_allocates_per_frame_beyond_the_loan() {
         let mut seen = 0;
         for s in v["stages"].as_array().unwrap() {
             let name = s["name"].as_str().unwrap();
-            let per_frame = s["allocations_per_frame"].as_f64();
-            assert!(per_frame.is_some(), "{name}: allocations not counted");
+            let system = s["allocations_per_frame"].as_f64();
+            let pooled = s["pooled_allocations_per_frame"].as_f64();
             let faults = s["page_faults_per_frame"].as_f64();
-            let bound = if Some(name) == exempt { 20.0 } else { 1.0 };
+            let bound = if Some(name) == learned { 20.0 } else { 1.0 };
             assert!(
                 faults.is_some_and(|f| f < bound),
                 "{scorer}: stage {name} takes {faults:?} page faults per frame after warm-up"
             );
-            if Some(name) == exempt {
-                continue;
-            }
+            let (want_system, pooled_ok): (f64, fn(f64) -> bool) = if name == "cluster" {
+                (1.0, |p| p == 0.0)
+            } else if Some(name) == learned {
+                (0.0, |p| p > 10.0)
+            } else {
+                (0.0, |p| p == 1.0)
+            };
             assert_eq!(
-                per_frame,
-                Some(1.0),
-                "{scorer}: stage {name} allocates {per_frame:?} per frame"
+                system,
+                Some(want_system),
+                "{scorer}: stage {name} makes {system:?} system allocations per frame (pooled {pooled:?})"
+            );
+            assert!(
+                pooled.is_some_and(pooled_ok),
+                "{scorer}: stage {name}: pooled allocations per frame {pooled:?}"
             );
             seen += 1;
         }
-        assert!(seen >= 4, "{v}");
+        assert!(seen >= 5, "{v}");
         iso.assert_clean();
     }
 }

@@ -86,8 +86,11 @@ pub struct StageRow {
     pub rejected: u64,
     /// Thread CPU time, ms.
     pub cpu_ms: f64,
-    /// Heap allocations per processed frame on the hot path (None = not counted).
+    /// Heap allocations per processed frame on the hot path that reached the system
+    /// allocator (None = not counted).
     pub allocations_per_frame: Option<f64>,
+    /// Allocations per processed frame the stage's hot-path pool served (None = not counted).
+    pub pooled_allocations_per_frame: Option<f64>,
     /// Page faults per processed frame after the first ten (None = no frame past those).
     pub page_faults_per_frame: Option<f64>,
 }
@@ -194,6 +197,9 @@ impl RunReport {
                 rejected: r.rejected,
                 cpu_ms: r.cpu_time_ns as f64 / 1e6,
                 allocations_per_frame: r.allocations.map(|a| a as f64 / r.published.max(1) as f64),
+                pooled_allocations_per_frame: r
+                    .pooled_allocations
+                    .map(|a| a as f64 / r.published.max(1) as f64),
                 page_faults_per_frame: (r.page_fault_frames > 0)
                     .then(|| r.page_faults as f64 / r.page_fault_frames as f64),
             });
@@ -237,7 +243,7 @@ impl RunReport {
     pub fn table(&self) -> String {
         let mut s = String::new();
         s.push_str(&format!(
-            "{:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>6} {:>9} {:>9} {:>8} {:>8}\n",
+            "{:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>6} {:>9} {:>9} {:>8} {:>8} {:>8}\n",
             "stage",
             "count",
             "p50_us",
@@ -251,6 +257,7 @@ impl RunReport {
             "q_p50_us",
             "q_p99_us",
             "allocs/f",
+            "pool/f",
             "faults/f"
         ));
         let row = |name: &str,
@@ -260,12 +267,13 @@ impl RunReport {
                    drops: String,
                    q: Option<&LatencySummary>,
                    allocs: Option<f64>,
+                   pooled: Option<f64>,
                    faults: Option<f64>| {
             let (qp50, qp99) = q.map_or(("-".to_string(), "-".to_string()), |q| {
                 (format!("{:.1}", q.p50_us), format!("{:.1}", q.p99_us))
             });
             format!(
-                "{:<12} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>7} {:>6} {:>9} {:>9} {:>8} {:>8}\n",
+                "{:<12} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>7} {:>6} {:>9} {:>9} {:>8} {:>8} {:>8}\n",
                 name,
                 l.count,
                 l.p50_us,
@@ -279,6 +287,7 @@ impl RunReport {
                 qp50,
                 qp99,
                 allocs.map_or("-".to_string(), |a| format!("{a:.1}")),
+                pooled.map_or("-".to_string(), |a| format!("{a:.1}")),
                 faults.map_or("-".to_string(), |f| format!("{f:.1}"))
             )
         };
@@ -291,6 +300,7 @@ impl RunReport {
                 st.drops.to_string(),
                 Some(&st.queueing),
                 st.allocations_per_frame,
+                st.pooled_allocations_per_frame,
                 st.page_faults_per_frame,
             ));
         }
@@ -301,6 +311,7 @@ impl RunReport {
                 e.budget_us,
                 e.misses,
                 "-".into(),
+                None,
                 None,
                 None,
                 None,

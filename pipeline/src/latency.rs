@@ -130,8 +130,11 @@ pub struct StageReport {
     pub sequence_restarts: u64,
     /// Thread CPU time, ns.
     pub cpu_time_ns: u64,
-    /// Heap allocations made while processing frames (loan to publish), if counted.
+    /// Heap allocations made through the system allocator while processing frames (loan to
+    /// publish), if counted.
     pub allocations: Option<u64>,
+    /// Allocations the stage's hot-path pool served while processing frames, if counted.
+    pub pooled_allocations: Option<u64>,
     /// Page faults taken while processing frames, after the first
     /// [`crate::runtime::PAGE_FAULT_WARMUP_FRAMES`].
     pub page_faults: u64,
@@ -157,6 +160,7 @@ impl StageReport {
             sequence_restarts: 0,
             cpu_time_ns: 0,
             allocations: None,
+            pooled_allocations: None,
             page_faults: 0,
             page_fault_frames: 0,
             warnings: Vec::new(),

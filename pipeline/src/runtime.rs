@@ -19,6 +19,7 @@
 use crate::frames::*;
 use crate::latency::{LatencyHistogram, StageReport};
 use crate::poll::{hybrid_step, spin_until, ArrivalPredictor, HybridStep, SpinPayoff, WakeLead};
+use crate::pool_alloc;
 use crate::rt::{now_ns, pin_current_thread, set_fifo_priority, sleep_until_ns, spin_for_us};
 use crate::ticker::Ticker;
 use crate::transport::{Edge, EdgePayload, Ipc, Transport};
@@ -198,6 +199,7 @@ pub const PAGE_FAULT_WARMUP_FRAMES: u64 = 10;
 #[derive(Debug, Clone, Copy)]
 struct FrameCounters {
     allocations: Option<u64>,
+    pooled_allocations: Option<u64>,
     page_faults: u64,
 }
 
@@ -205,6 +207,7 @@ impl FrameCounters {
     fn now() -> Self {
         Self {
             allocations: crate::rt::thread_allocations(),
+            pooled_allocations: crate::rt::thread_pooled_allocations(),
             page_faults: crate::rt::thread_page_faults(),
         }
     }
@@ -215,9 +218,43 @@ fn count_frame(report: &mut StageReport, before: FrameCounters) {
     if let (Some(b), Some(a)) = (before.allocations, crate::rt::thread_allocations()) {
         *report.allocations.get_or_insert(0) += a - b;
     }
+    if let (Some(b), Some(a)) = (
+        before.pooled_allocations,
+        crate::rt::thread_pooled_allocations(),
+    ) {
+        *report.pooled_allocations.get_or_insert(0) += a - b;
+    }
     if report.published >= PAGE_FAULT_WARMUP_FRAMES {
         report.page_faults += crate::rt::thread_page_faults().saturating_sub(before.page_faults);
         report.page_fault_frames += 1;
+    }
+}
+
+/// Step 1's start: the thread's hot-path pool (`[stages.NAME].pool_kib`), when the binary's
+/// global allocator is [`pool_alloc::PoolAllocator`]; else none. The caller holds it before
+/// everything else the thread owns, so that it is released last, when every block the stage
+/// took from it has come back. A pool that cannot be had is a warning, or a start-up error
+/// under `require_rt`.
+fn reserve_pool(
+    settings: &StageSettings,
+) -> Result<(Option<pool_alloc::ThreadPool>, Option<String>), PipelineError> {
+    let kib = settings.cfg.pool_kib;
+    if kib == 0 || !pool_alloc::is_installed() {
+        return Ok((None, None));
+    }
+    match pool_alloc::ThreadPool::reserve(kib as usize * 1024) {
+        Ok(pool) => Ok((Some(pool), None)),
+        Err(e) => {
+            let msg = format!(
+                "stage {}: no hot-path pool of {kib} KiB ({e}); its allocations go to the system allocator",
+                settings.name
+            );
+            if settings.require_rt {
+                Err(PipelineError::Realtime(msg))
+            } else {
+                Ok((None, Some(msg)))
+            }
+        }
     }
 }
 
@@ -364,7 +401,9 @@ where
     F: FnOnce(&StageEnv) -> Result<S, PipelineError>,
 {
     let name = settings.name;
+    let (_pool, pool_warning) = reserve_pool(settings)?;
     let mut thread = StageThread::open(transport, settings)?;
+    thread.report.warnings.extend(pool_warning);
     let env = StageEnv {
         node: &thread.node,
         transport,
@@ -447,6 +486,7 @@ where
         let Some(sample) = input.latest()? else {
             continue;
         };
+        let _hot_path = pool_alloc::Armed::begin();
         let enter = now_ns();
         let before = FrameCounters::now();
         let mut in_header = *sample.user_header();
@@ -532,7 +572,9 @@ where
     S: Source,
     F: FnOnce(&StageEnv) -> Result<S, PipelineError>,
 {
+    let (_pool, pool_warning) = reserve_pool(settings)?;
     let mut thread = StageThread::open(transport, settings)?;
+    thread.report.warnings.extend(pool_warning);
     let env = StageEnv {
         node: &thread.node,
         transport,
@@ -549,6 +591,7 @@ where
         let Some(tick) = ticker.wait(stop) else {
             break;
         };
+        let _hot_path = pool_alloc::Armed::begin();
         let enter = tick.woke_ns;
         let before = FrameCounters::now();
         let mut out = match output.loan() {

@@ -183,7 +183,16 @@ pub struct StageConfig {
     pub spin_us: u64,
     /// Extra busy delay added to every frame, in microseconds: fault injection for HIL tests.
     pub inject_delay_us: u64,
+    /// Size of the stage thread's hot-path pool, KiB (0 = none): what the thread allocates
+    /// while it processes a frame is served in constant time from this pool, reserved and
+    /// faulted in at start-up, instead of by the system allocator (`dynamo` binary only;
+    /// docs/performance.md). 16..=524288.
+    pub pool_kib: u64,
 }
+
+/// Default hot-path pool per stage, KiB: room for tract's per-run tensors of the shipped
+/// model (peak ~3 MiB live) with TLSF's size-class headroom.
+pub const DEFAULT_POOL_KIB: u64 = 8192;
 
 impl Default for StageConfig {
     fn default() -> Self {
@@ -194,6 +203,7 @@ impl Default for StageConfig {
             poll: PollMode::Hybrid,
             spin_us: DEFAULT_SPIN_US,
             inject_delay_us: 0,
+            pool_kib: DEFAULT_POOL_KIB,
         }
     }
 }
@@ -805,6 +815,13 @@ impl Config {
                     "the hybrid wait's spin window must be 1..=20000 us",
                 ));
             }
+            if s.pool_kib != 0 && !(16..=524_288).contains(&s.pool_kib) {
+                return Err(invalid(
+                    format!("stages.{name}.pool_kib"),
+                    s.pool_kib,
+                    "the hot-path pool must be 16..=524288 KiB (512 MiB), or 0 for none",
+                ));
+            }
         }
         let g = &self.segment;
         if !(g.wall_margin_m >= 0.0 && g.wall_margin_m <= 0.05) {
@@ -1214,6 +1231,16 @@ mod tests {
         assert!(e.contains("stages.cluster.spin_us = 50000"), "{e}");
         let e = err_text("[stages.cluster]\npoll = \"spin\"\n");
         assert!(e.contains("spin") && e.contains("hybrid"), "{e}");
+    }
+
+    #[test]
+    fn pool_size_out_of_range_is_named() {
+        let e = err_text("[stages.infer]\npool_kib = 8\n");
+        assert!(e.contains("stages.infer.pool_kib = 8"), "{e}");
+        let e = err_text("[stages.infer]\npool_kib = 1048576\n");
+        assert!(e.contains("stages.infer.pool_kib = 1048576"), "{e}");
+        let off = Config::from_toml_str("[stages.infer]\npool_kib = 0\n", "test.toml").unwrap();
+        assert!(off.validate_with_cpus(2).is_ok());
     }
 
     #[test]

@@ -4,7 +4,6 @@
 //! (the configuration loader, the exit status of an error). The pipeline itself is the
 //! `dynamo-launcher` crate.
 
-mod alloc_count;
 mod cli;
 mod commands;
 mod svg;
@@ -13,8 +12,11 @@ use clap::{Parser, Subcommand};
 use commands::*;
 use std::process::ExitCode;
 
+/// The system allocator with each stage thread's hot-path pool in front, counting per thread
+/// what each serves (`allocs/f`, `pool/f` in the run table).
 #[global_allocator]
-static ALLOCATOR: alloc_count::CountingAllocator = alloc_count::CountingAllocator;
+static ALLOCATOR: dynamo_pipeline::pool_alloc::PoolAllocator =
+    dynamo_pipeline::pool_alloc::PoolAllocator;
 
 #[derive(Parser)]
 #[command(
@@ -93,7 +95,10 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    dynamo_pipeline::rt::set_allocation_counter(alloc_count::thread_allocations);
+    use dynamo_pipeline::pool_alloc;
+    pool_alloc::mark_installed();
+    dynamo_pipeline::rt::set_allocation_counter(pool_alloc::thread_system_allocations);
+    dynamo_pipeline::rt::set_pooled_allocation_counter(pool_alloc::thread_pooled_allocations);
     let cli = Cli::parse();
     match dispatch(cli.command) {
         Ok(code) => code,
