@@ -4,7 +4,8 @@
 //!
 //! Input: a real crop tensor of a synthetic scene (the values do not change tract's work, but
 //! keep the comparison honest). onnxruntime runs in a child Python process
-//! (`tools/train/ort_bench.py`) one model at a time, after tract, on the same machine.
+//! (`tools/train/ort_bench.py`) on the same machine, taking turns with tract in
+//! [`INTERLEAVED_ROUNDS`] rounds per model and thread count.
 
 use crate::stages::{StageBench, Timing};
 use crate::time_n;
@@ -13,6 +14,7 @@ use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::crop::ImageView;
 use dynamo_grasp::onnx::OnnxModel;
 use dynamo_pipeline::frames::{boxed_zeroed, AffordanceMaps, CropTensor};
+use dynamo_pipeline::latency::LatencyHistogram;
 use dynamo_rt_config::Config;
 use std::path::{Path, PathBuf};
 
@@ -51,13 +53,20 @@ fn crop_tensor(cfg: &Config) -> Box<CropTensor> {
     t
 }
 
-/// onnxruntime p50/p99/max (us) for `path` with `threads` intra-op threads, if available.
+/// Rounds in which tract and onnxruntime take turns on each model and thread count. A shared
+/// VM's speed drifts by up to 1.6x within minutes; two blocks timed one after the other would
+/// put that drift into their ratio. Each round times tract, then onnxruntime, back to back;
+/// the ratio reported is the median of the rounds' ratios, the rows pool every round.
+pub const INTERLEAVED_ROUNDS: usize = 5;
+
+/// One onnxruntime timing of `path` with `threads` intra-op threads: every run's
+/// microseconds.
 fn onnxruntime(
     python: &str,
     path: &Path,
     iterations: usize,
     threads: usize,
-) -> Result<(f64, f64, f64), String> {
+) -> Result<Vec<f64>, String> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/train/ort_bench.py");
     let out = std::process::Command::new(python)
         .arg(&script)
@@ -80,11 +89,38 @@ fn onnxruntime(
     }
     let v: serde_json::Value =
         serde_json::from_slice(&out.stdout).map_err(|e| format!("ort_bench output: {e}"))?;
-    let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-    Ok((get("p50_us"), get("p99_us"), get("max_us")))
+    v["samples_us"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect::<Vec<f64>>())
+        .filter(|a| !a.is_empty())
+        .ok_or_else(|| "ort_bench output: no samples_us".to_string())
 }
 
-/// Time every model: tract 1 thread, tract `threads` threads, onnxruntime 1 and `threads`.
+/// Median of `v` (NaN when empty).
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// Microsecond samples as a latency histogram.
+fn histogram_of(samples_us: &[f64]) -> LatencyHistogram {
+    let mut h = LatencyHistogram::fine();
+    for &us in samples_us {
+        h.record_ns((us * 1000.0) as u64);
+    }
+    h
+}
+
+/// Time every model: tract and onnxruntime (when `python` has it) at 1 and `threads` threads,
+/// taking turns in [`INTERLEAVED_ROUNDS`] rounds of `iterations / rounds` runs each.
 pub fn infer_bench(
     cfg: &Config,
     models: &[BenchModel],
@@ -95,74 +131,76 @@ pub fn infer_bench(
     let t = crop_tensor(cfg);
     let mut out = boxed_zeroed::<AffordanceMaps>();
     let mut timings = Vec::new();
+    let mut ort_timings = Vec::new();
     let mut ratios = Vec::new();
-    let mut p50 = std::collections::BTreeMap::new();
+    let mut tract_p50 = std::collections::BTreeMap::new();
+    let mut paired = std::collections::BTreeMap::new();
+    let mut ort_note = None;
+    let per_round = iterations.div_ceil(INTERLEAVED_ROUNDS).max(1);
+    let th = threads.max(2);
+    let label = |runtime: &str, m: &BenchModel, t: usize| {
+        format!(
+            "{runtime} {} ({t} thread{})",
+            m.name,
+            if t > 1 { "s" } else { "" }
+        )
+    };
     for m in models {
-        for th in [1, threads.max(2)] {
+        for t_n in [1, th] {
             let mut model =
-                OnnxModel::from_bytes(&m.bytes, &m.path, th).map_err(|e| e.to_string())?;
-            let h = time_n(iterations, 3, || {
-                model.run(&t, &mut out).expect("bench model runs");
-            });
-            let s = h.summary();
-            p50.insert((m.name.clone(), "tract", th), s.p50_us);
+                OnnxModel::from_bytes(&m.bytes, &m.path, t_n).map_err(|e| e.to_string())?;
+            let mut tract = LatencyHistogram::fine();
+            let mut ort_samples = Vec::new();
+            let mut round_ratios = Vec::new();
+            for round in 0..INTERLEAVED_ROUNDS {
+                let warmup = if round == 0 { 3 } else { 1 };
+                let h = time_n(per_round, warmup, || {
+                    model.run(&t, &mut out).expect("bench model runs");
+                });
+                tract.merge(&h);
+                let (Some(py), None) = (python, &ort_note) else {
+                    continue;
+                };
+                match onnxruntime(py, &m.path, per_round, t_n) {
+                    Ok(samples) => {
+                        let ort_round = histogram_of(&samples).summary().p50_us;
+                        round_ratios.push(h.summary().p50_us / ort_round);
+                        ort_samples.extend(samples);
+                    }
+                    Err(e) => ort_note = Some(format!("onnxruntime skipped: {e}")),
+                }
+            }
+            let s = tract.summary();
+            tract_p50.insert((m.name.clone(), t_n), s.p50_us);
             timings.push(Timing {
-                name: format!(
-                    "tract {} ({th} thread{})",
-                    m.name,
-                    if th > 1 { "s" } else { "" }
-                ),
+                name: label("tract", m, t_n),
                 latency: s,
             });
-        }
-    }
-    let mut ort_note = None;
-    if let Some(py) = python {
-        'models: for m in models {
-            for th in [1, threads.max(2)] {
-                match onnxruntime(py, &m.path, iterations, th) {
-                    Ok((a, b, max)) => {
-                        p50.insert((m.name.clone(), "ort", th), a);
-                        timings.push(Timing {
-                            name: format!(
-                                "onnxruntime {} ({th} thread{})",
-                                m.name,
-                                if th > 1 { "s" } else { "" }
-                            ),
-                            latency: dynamo_pipeline::latency::LatencySummary {
-                                count: iterations as u64,
-                                p50_us: a,
-                                p99_us: b,
-                                max_us: max,
-                                ..Default::default()
-                            },
-                        });
-                    }
-                    Err(e) => {
-                        ort_note = Some(format!("onnxruntime skipped: {e}"));
-                        break 'models;
-                    }
-                }
+            if !ort_samples.is_empty() && ort_note.is_none() {
+                ort_timings.push(Timing {
+                    name: label("onnxruntime", m, t_n),
+                    latency: histogram_of(&ort_samples).summary(),
+                });
+                paired.insert((m.name.clone(), t_n), median(&mut round_ratios));
             }
         }
     }
-    let th = threads.max(2);
+    timings.extend(ort_timings);
     for m in models {
         let n = &m.name;
         if let (Some(a), Some(b)) = (
-            p50.get(&(n.clone(), "tract", 1)),
-            p50.get(&(n.clone(), "tract", th)),
+            tract_p50.get(&(n.clone(), 1)),
+            tract_p50.get(&(n.clone(), th)),
         ) {
             ratios.push((format!("tract {n}: 1 thread / {th} threads p50"), a / b));
         }
-        for t in [1, th] {
-            if let (Some(a), Some(b)) = (
-                p50.get(&(n.clone(), "tract", t)),
-                p50.get(&(n.clone(), "ort", t)),
-            ) {
+        for t_n in [1, th] {
+            if let Some(r) = paired.get(&(n.clone(), t_n)) {
                 ratios.push((
-                    format!("{n}: tract / onnxruntime p50 at {t} thread(s)"),
-                    a / b,
+                    format!(
+                        "{n}: tract / onnxruntime p50 at {t_n} thread(s), median of {INTERLEAVED_ROUNDS} interleaved rounds"
+                    ),
+                    *r,
                 ));
             }
         }
@@ -170,8 +208,8 @@ pub fn infer_bench(
     if models.len() >= 2 {
         let (a, b) = (&models[0].name, &models[1].name);
         if let (Some(x), Some(y)) = (
-            p50.get(&(b.clone(), "tract", 1)),
-            p50.get(&(a.clone(), "tract", 1)),
+            tract_p50.get(&(b.clone(), 1)),
+            tract_p50.get(&(a.clone(), 1)),
         ) {
             ratios.push((format!("tract 1 thread: {b} / {a} p50"), x / y));
         }

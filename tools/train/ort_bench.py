@@ -1,4 +1,5 @@
-"""Time one ONNX model under onnxruntime (CPU); prints {"p50_us", "p99_us", "max_us"} as JSON.
+"""Time one ONNX model under onnxruntime (CPU); prints {"p50_us", "p99_us", "max_us",
+"samples_us"} as JSON (samples_us: every timed run, so a caller can pool several calls).
 
 Called by `dynamo bench infer` so tract and onnxruntime are measured in the same run.
 """
@@ -36,6 +37,7 @@ def main() -> None:
         "p50_us": float(np.percentile(times, 50)),
         "p99_us": float(np.percentile(times, 99)),
         "max_us": float(np.max(times)),
+        "samples_us": [float(t) for t in times],
     }))
 
 
