@@ -51,7 +51,7 @@ def onnxruntime_max_diff(model: torch.nn.Module, path: Path, inputs: np.ndarray)
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--arch", default="fast", choices=["fast", "reference"])
+    ap.add_argument("--arch", default="fast", choices=["fast", "fast-s2d", "reference"])
     ap.add_argument("--width", type=int, default=16)
     ap.add_argument("--weights", type=Path)
     ap.add_argument("--seed", type=int, default=0)

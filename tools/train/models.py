@@ -8,11 +8,13 @@ from the normal approach in radians (within +-``ANGLE_RANGE_RAD``; dynamo_grasp:
 - ``DynamoGraspLinformer``: the architecture the original repository trained (FACTS.md
   section 1): 16x16 patches, Linformer encoder (dim 128, depth 12, 8 heads, k = 64), CLS-token
   head decoded by three transposed convolutions. About 3 M parameters.
-- ``FastAffordanceNet``: what we ship. A strided convolutional encoder to 1/16 resolution
-  (receptive field ~190 cells, i.e. the whole object in the 0.30 m window), one skip at 1/8,
-  and a DepthToSpace (PixelShuffle) decoder that predicts each 8x8 output block from one
-  feature vector, so no convolution runs at full resolution (FACTS.md section 7: tract's cost
-  is in full-resolution convolutions and resizes).
+- ``FastAffordanceNet``: what we ship. An encoder to 1/16 resolution (receptive field ~190
+  cells, i.e. the whole object in the 0.30 m window), one skip at 1/8, and a DepthToSpace
+  (PixelShuffle) decoder that predicts each 8x8 output block from one feature vector, so no
+  convolution runs at full resolution (FACTS.md section 7: tract's cost is in
+  full-resolution convolutions and resizes). Arch ``fast-s2d`` (the shipped depth models)
+  downsamples by SpaceToDepth and 1x1 convolutions, ``fast`` (RGB, GRASP-OPT) by strided
+  3x3 convolutions.
 """
 
 import torch
@@ -38,29 +40,51 @@ def normalise(x: torch.Tensor) -> torch.Tensor:
     return torch.cat(parts, dim=1)
 
 
-def conv_bn(cin, cout, stride=1, dilation=1):
+def conv_bn(cin, cout, stride=1, dilation=1, kernel=3):
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation, bias=False),
+        nn.Conv2d(cin, cout, kernel, stride=stride, padding=dilation * (kernel // 2), dilation=dilation, bias=False),
         nn.BatchNorm2d(cout),
         nn.ReLU(inplace=True),
     )
 
 
-class FastAffordanceNet(nn.Module):
-    """Strided conv encoder, one skip, DepthToSpace decoder. ``width`` scales all channels."""
+def space_to_depth_down(cin, cout, factor=2):
+    """Downsampling by ``factor`` as SpaceToDepth (PixelUnshuffle) and a 1x1 conv+BN+ReLU: a
+    ``factor`` x ``factor`` stride-``factor`` convolution that tract runs as one plain matrix
+    product (no im2col, no direct spatial convolution)."""
+    return nn.Sequential(nn.PixelUnshuffle(factor), conv_bn(factor * factor * cin, cout, kernel=1))
 
-    def __init__(self, width: int = 16, in_channels: int = 4, outputs: int = 1):
+
+class FastAffordanceNet(nn.Module):
+    """Strided conv encoder, one skip, DepthToSpace decoder. ``width`` scales all channels.
+
+    ``downsample="conv"``: each halving a 3x3 stride-2 convolution (stem at 1/2, then 1/4,
+    1/8, 1/16). ``"s2d"`` (arch ``fast-s2d``): SpaceToDepth steps instead, the stem straight
+    to 1/4 (4x4 blocks, 1x1 conv to ``width``), then 2x2 blocks to 1/8 and 1/16; the 3x3
+    convolutions at 1/8 and 1/16, the skip and the decoder are the same. Fewer
+    multiply-accumulates (82 M against 121 M at width 16) and no strided convolution, which
+    tract runs slowest (docs/performance.md)."""
+
+    def __init__(self, width: int = 16, in_channels: int = 4, outputs: int = 1, downsample: str = "conv"):
         super().__init__()
         if outputs not in (1, 3):
             raise ValueError(f"outputs {outputs}: expected 1 (affordance) or 3 (and roll, pitch)")
+        if downsample not in ("conv", "s2d"):
+            raise ValueError(f"downsample {downsample!r}: expected conv or s2d")
         w = width
         self.in_channels = in_channels
         self.outputs = outputs
-        self.stem = conv_bn(in_channels, w, stride=2)  # 128
-        self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
-        self.enc2 = nn.Sequential(conv_bn(2 * w, 3 * w, stride=2), conv_bn(3 * w, 3 * w))  # 32
+        if downsample == "conv":
+            self.stem = conv_bn(in_channels, w, stride=2)  # 128
+            self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
+            down8, down16 = conv_bn(2 * w, 3 * w, stride=2), conv_bn(3 * w, 4 * w, stride=2)
+        else:
+            self.stem = space_to_depth_down(in_channels, w, factor=4)  # 64
+            self.enc1 = nn.Identity()
+            down8, down16 = space_to_depth_down(w, 3 * w), space_to_depth_down(3 * w, 4 * w)
+        self.enc2 = nn.Sequential(down8, conv_bn(3 * w, 3 * w))  # 32
         self.enc3 = nn.Sequential(
-            conv_bn(3 * w, 4 * w, stride=2),  # 16
+            down16,  # 16
             conv_bn(4 * w, 4 * w, dilation=2),
             conv_bn(4 * w, 4 * w, dilation=2),
         )
@@ -172,11 +196,13 @@ def build(name: str, width: int = 16, in_channels: int = 4, outputs: int = 1) ->
     `outputs` 1 or 3 (GRASP-OPT; fast only)."""
     if name == "fast":
         return FastAffordanceNet(width, in_channels, outputs)
+    if name == "fast-s2d":
+        return FastAffordanceNet(width, in_channels, outputs, downsample="s2d")
     if name == "reference":
         if in_channels != 4 or outputs != 1:
             raise ValueError("the reference network takes 4 channels and has one output")
         return DynamoGraspLinformer()
-    raise ValueError(f"unknown architecture {name!r} (fast, reference)")
+    raise ValueError(f"unknown architecture {name!r} (fast, fast-s2d, reference)")
 
 
 def macs(model: nn.Module) -> int:

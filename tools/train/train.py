@@ -180,7 +180,7 @@ def tract_check(dynamo: Path, onnx_path: Path, model, x: np.ndarray) -> float | 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--arch", default="fast", choices=["fast", "reference"])
+    ap.add_argument("--arch", default="fast", choices=["fast", "fast-s2d", "reference"])
     ap.add_argument("--width", type=int, default=12)
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--batch", type=int, default=16)
