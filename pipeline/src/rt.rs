@@ -153,36 +153,35 @@ pub fn thread_cpu_time_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-/// Source of a per-thread allocation counter (installed by a binary that wraps the global
-/// allocator, as the `dynamo` binary installs [`crate::pool_alloc::PoolAllocator`]). Without one, allocation counts read 0
-/// and are reported as unknown.
-static ALLOC_COUNTER: std::sync::OnceLock<fn() -> u64> = std::sync::OnceLock::new();
-
-/// Install the per-thread allocation counter (once, at start-up).
-pub fn set_allocation_counter(counter: fn() -> u64) {
-    let _ = ALLOC_COUNTER.set(counter);
+/// The per-thread allocation counters of a binary that wraps the global allocator (the
+/// `dynamo` binary installs [`crate::pool_alloc::PoolAllocator`]'s). Without them, allocation
+/// counts read as unknown.
+#[derive(Debug, Clone, Copy)]
+pub struct AllocationCounters {
+    /// Allocations the calling thread made through the system allocator so far.
+    pub system: fn() -> u64,
+    /// Allocations the calling thread's hot-path pool served so far.
+    pub pooled: fn() -> u64,
 }
 
-/// Heap allocations the calling thread made through the system allocator so far, if a
-/// counter is installed.
+static ALLOC_COUNTERS: std::sync::OnceLock<AllocationCounters> = std::sync::OnceLock::new();
+
+/// Install the per-thread allocation counters (once, at start-up).
+pub fn set_allocation_counters(counters: AllocationCounters) {
+    let _ = ALLOC_COUNTERS.set(counters);
+}
+
+/// Heap allocations the calling thread made through the system allocator so far, if
+/// counters are installed.
 #[inline]
 pub fn thread_allocations() -> Option<u64> {
-    ALLOC_COUNTER.get().map(|f| f())
+    ALLOC_COUNTERS.get().map(|c| (c.system)())
 }
 
-/// Source of the per-thread count of allocations served by the thread's hot-path pool
-/// ([`crate::pool_alloc`]).
-static POOLED_COUNTER: std::sync::OnceLock<fn() -> u64> = std::sync::OnceLock::new();
-
-/// Install the per-thread pooled-allocation counter (once, at start-up).
-pub fn set_pooled_allocation_counter(counter: fn() -> u64) {
-    let _ = POOLED_COUNTER.set(counter);
-}
-
-/// Allocations the calling thread's hot-path pool served so far, if a counter is installed.
+/// Allocations the calling thread's hot-path pool served so far, if counters are installed.
 #[inline]
 pub fn thread_pooled_allocations() -> Option<u64> {
-    POOLED_COUNTER.get().map(|f| f())
+    ALLOC_COUNTERS.get().map(|c| (c.pooled)())
 }
 
 /// How a mapping will be accessed, for [`populate_mapping_containing`].

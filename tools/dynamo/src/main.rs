@@ -97,8 +97,10 @@ enum Command {
 fn main() -> ExitCode {
     use dynamo_pipeline::pool_alloc;
     pool_alloc::mark_installed();
-    dynamo_pipeline::rt::set_allocation_counter(pool_alloc::thread_system_allocations);
-    dynamo_pipeline::rt::set_pooled_allocation_counter(pool_alloc::thread_pooled_allocations);
+    dynamo_pipeline::rt::set_allocation_counters(dynamo_pipeline::rt::AllocationCounters {
+        system: pool_alloc::thread_system_allocations,
+        pooled: pool_alloc::thread_pooled_allocations,
+    });
     let cli = Cli::parse();
     match dispatch(cli.command) {
         Ok(code) => code,
