@@ -214,8 +214,11 @@ pub struct MethodSummary {
     pub picks: usize,
     /// Picks that sealed.
     pub successes: usize,
-    /// Outcome counts, [`Outcome::ALL`] order.
+    /// Outcome counts of the attempts executed or refused, [`Outcome::ALL`] order.
     pub outcomes: [u64; 8],
+    /// Picks in scenes where the method proposed no candidate at all: failures, but neither
+    /// a physical miss nor a refusal, so in no outcome column.
+    pub no_candidate: u64,
     /// Scenes with no reachable candidate.
     pub scenes_without_reachable: usize,
     /// Against the plan's first method on the same scenes: the mean per-scene difference of
@@ -389,6 +392,7 @@ fn eval_scene(
             let r = if reach.is_empty() {
                 match first_refusal {
                     Some((outcome, refusal)) => GraspResult::from_refusal(outcome, refusal),
+                    // Nothing proposed: the summary counts these as `no_candidate`.
                     None => GraspResult::from_outcome(Outcome::MissedTarget),
                 }
             } else {
@@ -505,7 +509,18 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
             } else {
                 0.0
             };
-            let outcomes = outcome_counts(scenes.iter().flat_map(|s| &s.methods[m].attempts));
+            let proposing = |s: &&SceneEval| s.methods[m].proposed > 0;
+            let outcomes = outcome_counts(
+                scenes
+                    .iter()
+                    .filter(proposing)
+                    .flat_map(|s| &s.methods[m].attempts),
+            );
+            let no_candidate = scenes
+                .iter()
+                .filter(|s| !proposing(s))
+                .map(|s| s.methods[m].attempts.len() as u64)
+                .sum();
             MethodSummary {
                 name: method.name(),
                 description: method.description(),
@@ -514,6 +529,7 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
                 picks: scenes.len() * plan.grasps,
                 successes: scenes.iter().map(|s| s.methods[m].successes).sum(),
                 outcomes,
+                no_candidate,
                 scenes_without_reachable: scenes
                     .iter()
                     .filter(|s| s.methods[m].reachable == 0)
@@ -540,8 +556,9 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
     for o in &Outcome::ALL[1..] {
         s.push_str(&format!(" {} |", o.name()));
     }
+    s.push_str(" no_candidate |");
     s.push_str("\n|---|---|---:|---:|---:|---:|---:|---:|");
-    for _ in &Outcome::ALL[1..] {
+    for _ in &Outcome::ALL {
         s.push_str("---:|");
     }
     s.push('\n');
@@ -564,6 +581,7 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
         for n in &r.outcomes[1..] {
             s.push_str(&format!(" {n} |"));
         }
+        s.push_str(&format!(" {} |", r.no_candidate));
         s.push('\n');
     }
     s
@@ -577,7 +595,7 @@ pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
     for o in &Outcome::ALL {
         s.push_str(&format!(",{}", o.name()));
     }
-    s.push('\n');
+    s.push_str(",no_candidate\n");
     for r in rows {
         s.push_str(&format!(
             "{},{},{},{},{},{},{:.6},{:.6},{},{},{}",
@@ -598,7 +616,7 @@ pub fn csv(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
         for n in r.outcomes {
             s.push_str(&format!(",{n}"));
         }
-        s.push('\n');
+        s.push_str(&format!(",{}\n", r.no_candidate));
     }
     s
 }
@@ -655,5 +673,58 @@ mod tests {
         assert!((h - expected).abs() < 1e-12, "{h} vs {expected}");
         // Identical methods differ by exactly nothing.
         assert_eq!(paired_difference(&[0.2, 0.8], &[0.2, 0.8]), (0.0, 0.0));
+    }
+
+    /// A scene where the method proposed nothing fails its picks as `no_candidate`, not as a
+    /// physical `missed_target`; every pick stays accounted for.
+    #[test]
+    fn picks_without_any_candidate_are_counted_apart_from_misses() {
+        let plan = EvalPlan {
+            scenes: 2,
+            grasps: 2,
+            seed: 0,
+            methods: vec![Method::Scorer {
+                kind: ScorerKind::Seal,
+                builtin: None,
+            }],
+            jobs: 1,
+            protocol: Protocol::Decision,
+            vlm: None,
+        };
+        let scene = |index: usize, proposed: usize, outcomes: [Outcome; 2]| SceneEval {
+            index,
+            seed: index as u64,
+            methods: vec![SceneOutcome {
+                successes: outcomes.iter().filter(|&&o| o == Outcome::Success).count(),
+                attempts: outcomes
+                    .iter()
+                    .map(|&o| GraspResult::from_outcome(o))
+                    .collect(),
+                pixels: vec![None; 2],
+                proposed,
+                reachable: proposed,
+            }],
+        };
+        let scenes = [
+            scene(0, 0, [Outcome::MissedTarget; 2]),
+            scene(1, 3, [Outcome::Success, Outcome::MissedTarget]),
+        ];
+        let rows = summarise(&plan, &scenes);
+        let missed = Outcome::ALL
+            .iter()
+            .position(|&o| o == Outcome::MissedTarget)
+            .unwrap();
+        assert_eq!(rows[0].no_candidate, 2);
+        assert_eq!(rows[0].outcomes[missed], 1);
+        assert_eq!(
+            rows[0].outcomes.iter().sum::<u64>() + rows[0].no_candidate,
+            4
+        );
+        assert!(markdown(&plan, &rows).contains(" no_candidate |"));
+        assert!(csv(&plan, &rows)
+            .lines()
+            .next()
+            .unwrap()
+            .ends_with(",no_candidate"));
     }
 }
