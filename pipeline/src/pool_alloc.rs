@@ -33,19 +33,13 @@ use rlsf::Tlsf;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::{Cell, UnsafeCell};
 use std::ptr::{null_mut, NonNull};
-use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU8, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicUsize, Ordering};
 
 /// Pools that may exist at once in a process (a stage thread holds one).
 pub const MAX_POOLS: usize = 64;
 
 /// TLSF over one pool: blocks up to 512 MiB (32 << 24), 16 second-level classes.
 type PoolTlsf = Tlsf<'static, u32, u16, 24, 16>;
-
-/// Slot states.
-const FREE: u8 = 0;
-const CLAIMED: u8 = 1;
-const LIVE: u8 = 2;
-const ORPHANED: u8 = 3;
 
 /// A freed block on its way back to a pool owned by another thread, written into the block's
 /// payload (TLSF's smallest payload is 16 bytes, 16-aligned).
@@ -56,7 +50,8 @@ struct RemoteFree {
 
 /// One registered pool.
 struct Slot {
-    state: AtomicU8,
+    /// Held by a thread's pool, or by an orphaned pool's mapping for good.
+    taken: AtomicBool,
     /// Address range of the mapping, `[start, end)`; 0 when unregistered.
     start: AtomicUsize,
     end: AtomicUsize,
@@ -64,18 +59,18 @@ struct Slot {
     outstanding: AtomicUsize,
     /// Blocks freed by other threads, a Treiber stack the owner empties with one swap.
     remote: AtomicPtr<RemoteFree>,
-    /// The TLSF state: touched only by the owning thread while the slot is LIVE.
+    /// The TLSF state: touched only by the owning thread.
     tlsf: UnsafeCell<PoolTlsf>,
 }
 
 // SAFETY: `tlsf` is only accessed by the thread that owns the slot (the one whose
-// `CURRENT_POOL` names it, while LIVE); every other field is atomic.
+// `CURRENT_POOL` names it); every other field is atomic.
 unsafe impl Sync for Slot {}
 
 impl Slot {
     const fn new() -> Self {
         Self {
-            state: AtomicU8::new(FREE),
+            taken: AtomicBool::new(false),
             start: AtomicUsize::new(0),
             end: AtomicUsize::new(0),
             outstanding: AtomicUsize::new(0),
@@ -251,8 +246,8 @@ impl ThreadPool {
         let slot = (0..MAX_POOLS)
             .find(|&i| {
                 SLOTS[i]
-                    .state
-                    .compare_exchange(FREE, CLAIMED, Ordering::AcqRel, Ordering::Relaxed)
+                    .taken
+                    .compare_exchange(false, true, Ordering::AcqRel, Ordering::Relaxed)
                     .is_ok()
             })
             .ok_or(ReserveError::NoSlot)?;
@@ -268,7 +263,7 @@ impl ThreadPool {
             )
         };
         if base == libc::MAP_FAILED {
-            SLOTS[slot].state.store(FREE, Ordering::Release);
+            SLOTS[slot].taken.store(false, Ordering::Release);
             return Err(ReserveError::Map(crate::rt::last_errno()));
         }
         let start = base as usize;
@@ -280,7 +275,7 @@ impl ThreadPool {
             }
         }
         let s = &SLOTS[slot];
-        // SAFETY: the slot is CLAIMED by this thread; the mapping is ours for good.
+        // SAFETY: this thread took the slot; the mapping is ours for good.
         unsafe {
             let block = NonNull::slice_from_raw_parts(NonNull::new_unchecked(base.cast()), bytes);
             (*s.tlsf.get()).insert_free_block_ptr(block);
@@ -289,7 +284,6 @@ impl ThreadPool {
         s.end.store(start + bytes, Ordering::Release);
         s.start.store(start, Ordering::Release);
         SLOTS_USED.fetch_max(slot + 1, Ordering::AcqRel);
-        s.state.store(LIVE, Ordering::Release);
         CURRENT_POOL.with(|c| c.set(slot + 1));
         Ok(Self {
             slot,
@@ -313,7 +307,6 @@ impl Drop for ThreadPool {
         // its TLSF.
         unsafe { s.take_back_remote_frees() };
         if s.outstanding.load(Ordering::Relaxed) != 0 {
-            s.state.store(ORPHANED, Ordering::Release);
             ORPHANED_POOLS.fetch_add(1, Ordering::Relaxed);
             return;
         }
@@ -324,7 +317,7 @@ impl Drop for ThreadPool {
             libc::munmap(start as *mut libc::c_void, self.bytes);
             *s.tlsf.get() = Tlsf::new();
         }
-        s.state.store(FREE, Ordering::Release);
+        s.taken.store(false, Ordering::Release);
     }
 }
 
