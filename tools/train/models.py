@@ -30,14 +30,18 @@ Z_SCALE_M = 0.1
 ANGLE_RANGE_RAD = 0.5
 
 
-def normalise(x: torch.Tensor) -> torch.Tensor:
-    """x, y, z to about unit scale, the mask as it is; r, g, b (if any) centred."""
-    xy = x[:, 0:2] / XY_SCALE_M
-    z = (x[:, 2:3] - Z_CENTRE_M) / Z_SCALE_M
-    parts = [xy, z, x[:, 3:4]]
-    if x.shape[1] > 4:
-        parts.append((x[:, 4:7] - 0.5) / 0.25)
-    return torch.cat(parts, dim=1)
+def normalisation(channels: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel (scale, shift), shape (1, C, 1, 1): x, y, z to about unit scale, the mask as
+    it is, r, g, b (if any) centred. One broadcast multiply-add in the exported graph, where
+    slicing the channels apart and concatenating them again cost tract two full copies of the
+    1 MiB input (docs/performance.md)."""
+    scale = [1.0 / XY_SCALE_M, 1.0 / XY_SCALE_M, 1.0 / Z_SCALE_M, 1.0]
+    shift = [0.0, 0.0, -Z_CENTRE_M / Z_SCALE_M, 0.0]
+    if channels > 4:
+        scale += [1.0 / 0.25] * (channels - 4)
+        shift += [-0.5 / 0.25] * (channels - 4)
+    as_tensor = lambda v: torch.tensor(v, dtype=torch.float32).reshape(1, channels, 1, 1)  # noqa: E731
+    return as_tensor(scale), as_tensor(shift)
 
 
 def conv_bn(cin, cout, stride=1, dilation=1, kernel=3):
@@ -49,10 +53,17 @@ def conv_bn(cin, cout, stride=1, dilation=1, kernel=3):
 
 
 def space_to_depth_down(cin, cout, factor=2):
-    """Downsampling by ``factor`` as SpaceToDepth (PixelUnshuffle) and a 1x1 conv+BN+ReLU: a
-    ``factor`` x ``factor`` stride-``factor`` convolution that tract runs as one plain matrix
-    product (no im2col, no direct spatial convolution)."""
-    return nn.Sequential(nn.PixelUnshuffle(factor), conv_bn(factor * factor * cin, cout, kernel=1))
+    """Downsampling by ``factor`` as SpaceToDepth and a 1x1 conv+BN+ReLU, written as the one
+    convolution that is: kernel ``factor`` x ``factor``, stride ``factor``, no padding (the
+    kernel's weight [o, c, i, j] is the 1x1's weight on SpaceToDepth channel c*f*f + i*f + j).
+    tract runs it as one matrix product over a lazily gathered input; written as
+    PixelUnshuffle and a 1x1 conv, tract materialised the block transpose in three MoveAxis
+    copies per step, 31 % of the run (docs/performance.md)."""
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, factor, stride=factor, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
 
 
 class FastAffordanceNet(nn.Module):
@@ -74,6 +85,9 @@ class FastAffordanceNet(nn.Module):
         w = width
         self.in_channels = in_channels
         self.outputs = outputs
+        scale, shift = normalisation(in_channels)
+        self.register_buffer("input_scale", scale, persistent=False)
+        self.register_buffer("input_shift", shift, persistent=False)
         if downsample == "conv":
             self.stem = conv_bn(in_channels, w, stride=2)  # 128
             self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
@@ -97,7 +111,7 @@ class FastAffordanceNet(nn.Module):
 
     def forward(self, x):
         mask = x[:, 3:4]
-        h = normalise(x)
+        h = x * self.input_scale + self.input_shift
         h = self.stem(h)
         h = self.enc1(h)
         s8 = self.enc2(h)
