@@ -353,6 +353,8 @@ fn bench_pipeline_vs_python_times_both_stacks_on_the_same_frame() {
         assert!(r["python_p50_us"].as_f64().unwrap() > 0.0, "{r}");
     }
     assert_eq!(v["pipeline"]["frames"]["unaccounted"], 0, "{v}");
+    // The Python loop is paced as the pipeline's replay is: a frame every 1/30 s.
+    assert_eq!(v["python"]["rate_hz"].as_f64(), Some(30.0), "{v}");
     let ours = &v["our_cells_on_pipeline_map"];
     let theirs: Vec<&serde_json::Value> = v["python"]["cluster_on_pipeline_maps"]["candidates"]
         .as_array()

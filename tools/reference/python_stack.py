@@ -13,7 +13,11 @@ Per frame, in one thread, on arrays already in memory:
   ik        ur-analytic-ik for the best candidate's tool pose (z along v), the solution
             closest to the observation pose.
 
-    python3 tools/reference/python_stack.py --spec spec.json --frames 300
+    python3 tools/reference/python_stack.py --spec spec.json --frames 300 [--rate-hz 30]
+
+`--rate-hz` paces the loop as a camera delivers frames (the bench passes the pipeline's
+camera rate: both sides then sleep between frames, which on a shared VM costs the next
+frame's inference its warm caches); without it the frames run back to back.
 
 spec.json (written by `dynamo bench pipeline`): depth (.npy, metres), segmask (.npy), target,
 model (.onnx), fx, fy, camera_in_base (4x4, row-major 16), tcp_m, q0 (6), argmax_below,
@@ -120,6 +124,9 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rate-hz", type=float, default=0.0,
+                    help="start a frame every 1/rate seconds, as a camera would deliver them "
+                         "(the pipeline's replay is paced so); 0 = back to back")
     a = ap.parse_args()
     try:
         import onnxruntime as ort
@@ -145,7 +152,14 @@ def main() -> int:
     stages = {"crop": [], "infer": [], "cluster": [], "ik": []}
     e2e = []
     first = None
+    period_ns = int(1e9 / a.rate_hz) if a.rate_hz > 0 else 0
+    start_ns = time.perf_counter_ns()
     for i in range(a.warmup + a.frames):
+        if period_ns:
+            # Wait for the frame's arrival time, as a loop reading a camera does.
+            ahead_ns = start_ns + i * period_ns - time.perf_counter_ns()
+            if ahead_ns > 0:
+                time.sleep(ahead_ns / 1e9)
         t0 = time.perf_counter_ns()
         tensor = preprocess(depth, segmask, spec["target"])
         t1 = time.perf_counter_ns()
@@ -185,6 +199,7 @@ def main() -> int:
         "end_to_end": summary(e2e),
         "first_frame": first,
         "threads": a.threads,
+        "rate_hz": a.rate_hz,
         "versions": {"numpy": np.__version__, "onnxruntime": ort.__version__},
     }))
     return 0

@@ -106,6 +106,10 @@ pub enum BenchWhat {
         /// `infer.threads`, default 1).
         #[arg(long, default_value_t = 1)]
         python_threads: usize,
+        /// Run the Python stack's frames back to back (default: paced at the pipeline's
+        /// camera rate, `pipeline.camera_rate_hz`, as the pipeline's replay is).
+        #[arg(long)]
+        python_back_to_back: bool,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -237,6 +241,7 @@ pub fn bench(what: BenchWhat) -> Result<ExitCode> {
             vs_python,
             python,
             python_threads,
+            python_back_to_back,
             json,
         } => {
             if frames == 0 {
@@ -264,6 +269,7 @@ pub fn bench(what: BenchWhat) -> Result<ExitCode> {
                     target,
                     python,
                     python_threads,
+                    python_back_to_back,
                 },
             )?;
             (

@@ -43,6 +43,8 @@ pub struct PipelineBenchArgs {
     pub python: Option<String>,
     /// onnxruntime intra-op threads.
     pub python_threads: usize,
+    /// Run the Python frames back to back instead of at the pipeline's camera rate.
+    pub python_back_to_back: bool,
 }
 
 /// One stage's row: the pipeline's and the Python stack's processing time.
@@ -278,6 +280,12 @@ fn run_python(
         .arg(a.frames.to_string())
         .arg("--threads")
         .arg(a.python_threads.to_string())
+        .arg("--rate-hz")
+        .arg(if a.python_back_to_back {
+            "0".to_string()
+        } else {
+            cfg.pipeline.camera_rate_hz.to_string()
+        })
         .output()
         .with_context(|| format!("--python {py}: cannot start it"))?;
     let text = String::from_utf8_lossy(&out.stdout);
@@ -335,11 +343,18 @@ fn assemble(
         .unwrap_or_default();
     let py_e2e = py.as_ref().and_then(|v| summary_of(&v["end_to_end"]));
     push("end to end", (e2e.p50_us, e2e.p99_us), py_e2e);
-    let notes = vec![
+    let mut notes = vec![
         "ours end to end: capture stamp to the published decision (capture, 4 shared-memory hops, reach with IK, limits, collision checks and a trajectory); Python: arrays in memory to one IK solution, one thread, no transport".into(),
         "our cluster stage also scores the seal at each candidate; the Python step does not".into(),
         "reach vs IK: the reach stage plans (IK of entry and pre-grasp, limits, bin collision, ruckig); the Python step solves IK once".into(),
     ];
+    if let Some(rate) = py.as_ref().and_then(|v| v["rate_hz"].as_f64()) {
+        notes.push(if rate > 0.0 {
+            format!("both sides paced: a frame every 1/{rate} s (the camera rate); --python-back-to-back runs the Python frames without pause")
+        } else {
+            "the Python frames ran back to back (--python-back-to-back), the pipeline's at the camera rate".to_string()
+        });
+    }
     PipelineBench {
         rows,
         pipeline: serde_json::json!({
