@@ -8,6 +8,7 @@ After export, onnxruntime's output is compared with PyTorch's on random inputs.
 """
 
 import argparse
+import copy
 import sys
 from pathlib import Path
 
@@ -21,7 +22,12 @@ OPSET = 17
 
 
 def export(model: torch.nn.Module, out: Path) -> None:
+    """Write `model` as ONNX; the input normalisation folded into the stem where that is
+    exact (`models.fold_input_normalisation`), on a copy: `model` itself is left as it is,
+    so the caller's PyTorch-against-onnxruntime check also checks the fold."""
     model.eval()
+    model = copy.deepcopy(model)
+    models.fold_input_normalisation(model)
     channels = getattr(model, "in_channels", 4)
     dummy = torch.zeros(1, channels, 256, 256)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -32,8 +32,9 @@ ANGLE_RANGE_RAD = 0.5
 
 def normalisation(channels: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-channel (scale, shift), shape (1, C, 1, 1): x, y, z to about unit scale, the mask as
-    it is, r, g, b (if any) centred. One broadcast multiply-add in the exported graph, where
-    slicing the channels apart and concatenating them again cost tract two full copies of the
+    it is, r, g, b (if any) centred. A broadcast multiply-add in training; in the exported
+    ``fast-s2d`` graph folded into the stem (`fold_input_normalisation`). Slicing the channels
+    apart and concatenating them again, as this once did, cost tract two full copies of the
     1 MiB input (docs/performance.md)."""
     scale = [1.0 / XY_SCALE_M, 1.0 / XY_SCALE_M, 1.0 / Z_SCALE_M, 1.0]
     shift = [0.0, 0.0, -Z_CENTRE_M / Z_SCALE_M, 0.0]
@@ -88,6 +89,8 @@ class FastAffordanceNet(nn.Module):
         scale, shift = normalisation(in_channels)
         self.register_buffer("input_scale", scale, persistent=False)
         self.register_buffer("input_shift", shift, persistent=False)
+        # Set by `fold_input_normalisation` (export only): the stem's weights carry it.
+        self.normalisation_folded = False
         if downsample == "conv":
             self.stem = conv_bn(in_channels, w, stride=2)  # 128
             self.enc1 = conv_bn(w, 2 * w, stride=2)  # 64
@@ -111,7 +114,7 @@ class FastAffordanceNet(nn.Module):
 
     def forward(self, x):
         mask = x[:, 3:4]
-        h = x * self.input_scale + self.input_shift
+        h = x if self.normalisation_folded else x * self.input_scale + self.input_shift
         h = self.stem(h)
         h = self.enc1(h)
         s8 = self.enc2(h)
@@ -124,6 +127,31 @@ class FastAffordanceNet(nn.Module):
         affordance = torch.sigmoid(logits[:, 0:1]) * mask
         angles = torch.tanh(logits[:, 1:3]) * ANGLE_RANGE_RAD * mask
         return torch.cat([affordance, angles], dim=1)
+
+
+def fold_input_normalisation(model: nn.Module) -> bool:
+    """For export, in place, on a model in eval mode: move the fixed input normalisation into
+    the stem, so the exported graph's first node is the stem convolution reading the input
+    tensor (no 1 MiB multiply-add pass before it). Exact where the stem convolution has no
+    padding (arch ``fast-s2d``): conv(s x + b) = conv_{W s}(x) + sum(W b), and the constant
+    moves into the batch norm's running mean. Returns whether it folded (False: another
+    architecture, left as it is)."""
+    stem = getattr(model, "stem", None)
+    if not isinstance(model, FastAffordanceNet) or model.normalisation_folded:
+        return False
+    conv, bn = stem[0], stem[1]
+    if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)) or conv.padding != (0, 0):
+        return False
+    if model.training:
+        raise ValueError("fold_input_normalisation: the model must be in eval mode")
+    scale = model.input_scale.reshape(1, -1, 1, 1)
+    shift = model.input_shift.reshape(1, -1, 1, 1)
+    with torch.no_grad():
+        constant = (conv.weight * shift).sum(dim=(1, 2, 3))
+        conv.weight.mul_(scale)
+        bn.running_mean.sub_(constant)
+    model.normalisation_folded = True
+    return True
 
 
 class LinformerSelfAttention(nn.Module):
