@@ -81,10 +81,11 @@ pub fn run_one_stage(
     .with_context(|| format!("stage {}", node.decl.name))
 }
 
-/// The process-wide memory settings, before any stage starts: mlockall and keeping freed
-/// memory mapped (docs/deployment.md, "Memory"). What the machine refuses is a warning, or an
-/// error with `require_rt`.
-fn set_up_process_memory(cfg: &Config) -> Result<()> {
+/// The process-wide settings, before any stage starts: mlockall, keeping freed memory mapped
+/// (docs/deployment.md, "Memory") and the PM QoS CPU latency request ("Idle states"). What the
+/// machine refuses is a warning, or an error with `require_rt`. The returned value holds the
+/// latency request: keep it until the stages have stopped.
+fn set_up_process(cfg: &Config) -> Result<Option<dynamo_pipeline::rt::CpuLatencyRequest>> {
     let refused = |e: String| {
         if cfg.pipeline.require_rt {
             return Err(anyhow!(e));
@@ -98,7 +99,18 @@ fn set_up_process_memory(cfg: &Config) -> Result<()> {
     if cfg.pipeline.retain_freed_memory {
         dynamo_pipeline::rt::retain_freed_memory().or_else(refused)?;
     }
-    Ok(())
+    let Some(us) = cfg.pipeline.cpu_latency_us else {
+        return Ok(None);
+    };
+    match dynamo_pipeline::rt::request_cpu_latency(us) {
+        Ok(request) => {
+            if dynamo_pipeline::rt::cpuidle_driver().is_none() {
+                eprintln!("warning: pipeline.cpu_latency_us = {us}: this machine has no cpuidle driver (idle is the CPU's halt), so the request changes nothing here");
+            }
+            Ok(Some(request))
+        }
+        Err(e) => refused(e).map(|()| None),
+    }
 }
 
 /// `dynamo run`: every stage as a thread of this process; returns the run's report.
@@ -137,7 +149,7 @@ fn run_pipeline_inner(
     mut decision_log: Option<DecisionLog>,
     recorder: Option<&crate::mcap_recorder::McapRecorder>,
 ) -> Result<RunReport> {
-    set_up_process_memory(cfg)?;
+    let _cpu_latency = set_up_process(cfg)?;
     let transport = Transport::from_config(cfg)?;
     let cfg = Arc::new(cfg.clone());
     // Downstream first, so nothing upstream publishes before its subscribers exist; the
@@ -349,7 +361,7 @@ pub fn run_stage_process(
     stop: &AtomicBool,
     hlog_dir: Option<PathBuf>,
 ) -> Result<StageOutcome> {
-    set_up_process_memory(cfg)?;
+    let _cpu_latency = set_up_process(cfg)?;
     let transport = Transport::from_config(cfg)?;
     let decl = graph.nodes()[slot].decl;
     let budget = settings(graph, cfg, slot, None).budget_us;

@@ -128,6 +128,64 @@ pub fn retain_freed_memory() -> Result<(), String> {
     }
 }
 
+/// Linux's PM QoS CPU latency device: a process that writes a latency in microseconds (a
+/// native-endian i32) and keeps the file open caps the exit latency of the idle states every
+/// core may enter; closing it withdraws the request. Reading it gives the target in force.
+pub const CPU_LATENCY_DEVICE: &str = "/dev/cpu_dma_latency";
+
+/// A held PM QoS CPU latency request ([`request_cpu_latency`]); dropping it closes the device
+/// and so withdraws the request.
+#[derive(Debug)]
+pub struct CpuLatencyRequest {
+    _device: std::fs::File,
+    /// The latency asked for, microseconds.
+    pub latency_us: u32,
+}
+
+/// Ask the kernel to keep every core out of idle states slower than `latency_us` to leave,
+/// for as long as the returned request lives. Needs write access to [`CPU_LATENCY_DEVICE`]
+/// (root, or a udev rule). It does nothing on a machine without a cpuidle driver (idle is then
+/// the architecture's halt, e.g. in a Firecracker VM): [`cpuidle_driver`] tells.
+pub fn request_cpu_latency(latency_us: u32) -> Result<CpuLatencyRequest, String> {
+    use std::io::Write;
+    let value = i32::try_from(latency_us)
+        .map_err(|_| format!("pipeline.cpu_latency_us = {latency_us}: above i32"))?;
+    let mut device = std::fs::OpenOptions::new()
+        .write(true)
+        .open(CPU_LATENCY_DEVICE)
+        .map_err(|e| {
+            format!("pipeline.cpu_latency_us = {latency_us}: cannot open {CPU_LATENCY_DEVICE} for writing: {e} (needs root or a udev rule granting it)")
+        })?;
+    device.write_all(&value.to_ne_bytes()).map_err(|e| {
+        format!(
+            "pipeline.cpu_latency_us = {latency_us}: {CPU_LATENCY_DEVICE} refused the request: {e}"
+        )
+    })?;
+    Ok(CpuLatencyRequest {
+        _device: device,
+        latency_us,
+    })
+}
+
+/// The PM QoS CPU latency target in force, microseconds (the smallest request held by any
+/// process; 2 000 000 000 when none is).
+pub fn cpu_latency_in_force_us() -> Result<i32, String> {
+    use std::io::Read;
+    let mut bytes = [0u8; 4];
+    std::fs::File::open(CPU_LATENCY_DEVICE)
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .map_err(|e| format!("cannot read {CPU_LATENCY_DEVICE}: {e}"))?;
+    Ok(i32::from_ne_bytes(bytes))
+}
+
+/// The kernel's cpuidle driver (`intel_idle`, `acpi_idle`, `haltpoll`, ...), or None where
+/// there is none and a PM QoS latency request changes nothing.
+pub fn cpuidle_driver() -> Option<String> {
+    let name = std::fs::read_to_string("/sys/devices/system/cpu/cpuidle/current_driver").ok()?;
+    let name = name.trim();
+    (!name.is_empty() && name != "none").then(|| name.to_string())
+}
+
 /// Page faults (minor and major) the calling thread has taken so far: each is a trip into the
 /// kernel, and a minor one on fresh memory zeroes a page (~1 us here). One getrusage call,
 /// ~0.25 us on this project's VM.

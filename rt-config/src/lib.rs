@@ -112,7 +112,18 @@ pub struct PipelineConfig {
     pub populate_shared_memory: bool,
     /// Fail at start-up when pinning, SCHED_FIFO or mlockall are not permitted (else warn).
     pub require_rt: bool,
+    /// Hold a PM QoS CPU latency request of this many microseconds while the pipeline runs
+    /// (Linux `/dev/cpu_dma_latency`, as cyclictest does): the cpuidle governor then keeps
+    /// every core out of idle states slower than that to leave, e.g. 0 = shallowest only.
+    /// Deep idle states flush a core's caches, so a stage that sleeps between frames starts
+    /// its next frame cold (docs/deployment.md, "Idle states"). Unset: the system's policy.
+    /// 0..=100000.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu_latency_us: Option<u32>,
 }
+
+/// Largest `pipeline.cpu_latency_us` accepted, microseconds.
+pub const MAX_CPU_LATENCY_US: u32 = 100_000;
 
 impl Default for PipelineConfig {
     fn default() -> Self {
@@ -126,6 +137,7 @@ impl Default for PipelineConfig {
             retain_freed_memory: true,
             populate_shared_memory: true,
             require_rt: false,
+            cpu_latency_us: None,
         }
     }
 }
@@ -760,6 +772,13 @@ impl Config {
                 "1..=32 characters of letters, digits, _ - .",
             ));
         }
+        if let Some(us) = p.cpu_latency_us.filter(|us| *us > MAX_CPU_LATENCY_US) {
+            return Err(invalid(
+                "pipeline.cpu_latency_us",
+                us,
+                "must be in 0..=100000 (a request above 100 ms asks nothing of any idle state)",
+            ));
+        }
         if !(p.camera_rate_hz.is_finite() && (0.1..=1000.0).contains(&p.camera_rate_hz)) {
             return Err(invalid(
                 "pipeline.camera_rate_hz",
@@ -1215,6 +1234,18 @@ mod tests {
     fn unknown_key_is_named() {
         let e = err_text("[stages.crop]\nbudgte_us = 5\n");
         assert!(e.contains("budgte_us"), "{e}");
+    }
+
+    #[test]
+    fn cpu_latency_request_is_checked_and_round_trips() {
+        let e = err_text("[pipeline]\ncpu_latency_us = 200000\n");
+        assert!(e.contains("pipeline.cpu_latency_us = 200000"), "{e}");
+        let cfg = Config::from_toml_str("[pipeline]\ncpu_latency_us = 0\n", "t").unwrap();
+        cfg.validate_with_cpus(2).unwrap();
+        assert_eq!(cfg.pipeline.cpu_latency_us, Some(0));
+        let back = Config::from_toml_str(&cfg.to_toml(), "printed").unwrap();
+        assert_eq!(back.pipeline.cpu_latency_us, Some(0));
+        assert_eq!(Config::default().pipeline.cpu_latency_us, None);
     }
 
     #[test]

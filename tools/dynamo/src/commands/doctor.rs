@@ -81,6 +81,44 @@ fn shm_needed(cfg: &dynamo_rt_config::Config) -> u64 {
 }
 
 /// `dynamo doctor`
+/// The cores' idle states against `pipeline.cpu_latency_us` (docs/deployment.md, "Idle
+/// states"): which cpuidle driver decides them, the PM QoS target in force, and whether the
+/// request the configuration asks for can be made.
+fn idle_states_check(cfg: &dynamo_rt_config::Config, needs_rt: bool) -> Check {
+    use dynamo_pipeline::rt::{cpu_latency_in_force_us, cpuidle_driver, CPU_LATENCY_DEVICE};
+    let driver = cpuidle_driver();
+    let in_force = match cpu_latency_in_force_us() {
+        Ok(us) if us >= 2_000_000_000 => "no request in force".to_string(),
+        Ok(us) => format!("{us} us in force"),
+        Err(e) => e,
+    };
+    let device = std::ffi::CString::new(CPU_LATENCY_DEVICE).expect("no NUL in the path");
+    // SAFETY: access reads the NUL-terminated path we own.
+    let writable = unsafe { libc::access(device.as_ptr(), libc::W_OK) } == 0;
+    let asked = cfg.pipeline.cpu_latency_us;
+    let found = format!(
+        "cpuidle driver {}; PM QoS {in_force}; cpu_latency_us = {}; {CPU_LATENCY_DEVICE} {}",
+        driver.as_deref().unwrap_or("none (idle is the CPU's halt)"),
+        asked.map_or("unset".to_string(), |us| us.to_string()),
+        if writable { "writable" } else { "not writable" },
+    );
+    let status = match (asked, writable, &driver) {
+        (Some(_), false, _) if needs_rt => "missing",
+        (Some(_), false, _) => "warn",
+        (None, _, Some(_)) => "warn",
+        _ => "ok",
+    };
+    Check {
+        what: "idle states (pipeline.cpu_latency_us)".into(),
+        found,
+        status,
+        hint: format!(
+            "pipeline.cpu_latency_us = 0 keeps the cores in their shallowest idle state while the \
+             pipeline runs; it needs write access to {CPU_LATENCY_DEVICE} (root, or a udev rule)"
+        ),
+    }
+}
+
 pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config)?;
     let mut checks = Vec::new();
@@ -221,6 +259,7 @@ pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
             "busy-polling SCHED_FIFO stages are throttled to 95 % unless sched_rt_runtime_us = -1"
                 .into(),
     });
+    checks.push(idle_states_check(&cfg, needs_rt));
     let need = shm_needed(&cfg);
     // SAFETY: statvfs writes into the struct we own; the path is a valid C string.
     let (shm_free, shm_total) = unsafe {
