@@ -30,7 +30,7 @@ pub struct BenchModel {
 
 /// A real crop of a synthetic scene, with its colour channels (for the RGB model; a depth
 /// model reads the first four).
-fn crop_tensor(cfg: &Config) -> Box<CropTensor> {
+pub fn crop_tensor(cfg: &Config) -> Box<CropTensor> {
     let mut cfg = cfg.clone();
     cfg.camera.colour = true;
     let cfg = &cfg;
