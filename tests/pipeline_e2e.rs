@@ -129,6 +129,68 @@ fn shipped_model_grasps_lie_on_the_target() {
     grasps_lie_on_target("model");
 }
 
+/// `stages.<name>.warm_up`: the inference stage runs the learned model once on scratch data
+/// shortly before each frame is due. That changes no decision (every frame both runs decided
+/// is decided the same, field for field), takes nothing from the system allocator, and the
+/// stages with nothing to warm (all the others, asked too) run none.
+#[test]
+fn a_warm_up_before_each_frame_changes_no_decision() {
+    let mut decided = Vec::new();
+    for warm in [false, true] {
+        let iso = Isolation::new(&format!("warm_up_{warm}"));
+        let dir = TempDir::new("warm_up", &warm.to_string());
+        let log = dir.join("decisions.jsonl");
+        let mut args: Vec<String> = ["run", "--frames", "40", "--json", "--decisions"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        args.push(log.display().to_string());
+        for stage in ["crop", "infer", "cluster", "reach"] {
+            args.extend(["--set".into(), format!("stages.{stage}.warm_up={warm}")]);
+        }
+        args.extend(iso.args());
+        args.extend(quick_scene_args());
+        let v = run_json(&args);
+        assert_eq!(v["frames"]["unaccounted"], 0, "{v}");
+        for s in v["stages"].as_array().unwrap() {
+            let name = s["name"].as_str().unwrap();
+            let warm_ups = s["warm_ups"].as_u64().unwrap();
+            if warm && name == "infer" {
+                // The first frames teach the arrival predictor the rate.
+                assert!(warm_ups >= 20, "{warm_ups} warm-ups in 40 frames");
+                assert_eq!(s["allocations_per_frame"].as_f64(), Some(0.0), "{s}");
+            } else {
+                assert_eq!(warm_ups, 0, "warm_up = {warm}: stage {name}");
+            }
+        }
+        let text = std::fs::read_to_string(&log).expect("decision log");
+        let by_sequence: std::collections::BTreeMap<u64, String> = text
+            .lines()
+            .map(|line| {
+                let v: serde_json::Value = serde_json::from_str(line).expect("JSON line");
+                (v["sequence"].as_u64().expect("sequence"), line.to_string())
+            })
+            .collect();
+        decided.push(by_sequence);
+        iso.assert_clean();
+    }
+    let (cold, warm) = (&decided[0], &decided[1]);
+    let mut compared = 0;
+    for (sequence, line) in cold {
+        if let Some(other) = warm.get(sequence) {
+            assert_eq!(
+                line, other,
+                "frame {sequence}: without and with the warm-up"
+            );
+            compared += 1;
+        }
+    }
+    assert!(
+        compared >= 30,
+        "only {compared} frames decided in both runs"
+    );
+}
+
 /// In steady state no stage's hot path reaches the system allocator: what the libraries
 /// allocate inside their calls (iceoryx2 0.10 one `Rc` per loaned sample, tract its per-run
 /// tensors; docs/performance.md) is served by the stage thread's hot-path pool

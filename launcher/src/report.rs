@@ -93,6 +93,10 @@ pub struct StageRow {
     pub pooled_allocations_per_frame: Option<f64>,
     /// Page faults per processed frame after the first ten (None = no frame past those).
     pub page_faults_per_frame: Option<f64>,
+    /// Warm-up runs (`stages.<name>.warm_up`), and those a frame arrived during.
+    pub warm_ups: u64,
+    /// Warm-ups a frame arrived during (it waited for the warm-up's end).
+    pub warm_ups_overlapped: u64,
 }
 
 /// End-to-end row.
@@ -202,6 +206,8 @@ impl RunReport {
                     .map(|a| a as f64 / r.published.max(1) as f64),
                 page_faults_per_frame: (r.page_fault_frames > 0)
                     .then(|| r.page_faults as f64 / r.page_fault_frames as f64),
+                warm_ups: r.warm_ups,
+                warm_ups_overlapped: r.warm_ups_overlapped,
             });
             if let Some(e) = &o.end_to_end {
                 e2e = Some(EndToEndRow {
@@ -341,6 +347,12 @@ impl RunReport {
         s.push_str(&format!("decisions: {}\n", list(&self.decisions)));
         if !self.rejects.is_empty() {
             s.push_str(&format!("rejected frames: {}\n", list(&self.rejects)));
+        }
+        for st in self.stages.iter().filter(|st| st.warm_ups > 0) {
+            s.push_str(&format!(
+                "{} warm-ups: {} ({} with a frame arriving during one)\n",
+                st.name, st.warm_ups, st.warm_ups_overlapped
+            ));
         }
         if self.mean_trajectory_s > 0.0 {
             s.push_str(&format!(

@@ -140,6 +140,10 @@ pub struct StageReport {
     pub page_faults: u64,
     /// Frames whose page faults were counted.
     pub page_fault_frames: u64,
+    /// Warm-up runs (`stages.<name>.warm_up`).
+    pub warm_ups: u64,
+    /// Warm-ups a frame arrived during: that frame waited for the warm-up's end.
+    pub warm_ups_overlapped: u64,
     /// Start-up warnings (RT privileges not granted, ...).
     pub warnings: Vec<String>,
 }
@@ -163,6 +167,8 @@ impl StageReport {
             pooled_allocations: None,
             page_faults: 0,
             page_fault_frames: 0,
+            warm_ups: 0,
+            warm_ups_overlapped: 0,
             warnings: Vec::new(),
         }
     }

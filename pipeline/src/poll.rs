@@ -58,6 +58,11 @@ impl ArrivalPredictor {
         self.last_ns = Some(t_ns);
     }
 
+    /// The mean interval between arrivals, if the rate is known, ns.
+    pub fn mean_interval_ns(&self) -> Option<u64> {
+        self.mean_interval_ns
+    }
+
     /// The predicted arrival of the next input, if the rate is known.
     pub fn next_arrival_ns(&self) -> Option<u64> {
         Some(self.last_ns? + self.mean_interval_ns?)

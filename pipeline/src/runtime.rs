@@ -83,6 +83,14 @@ pub trait Stage {
     /// Called on every wake-up, frame or not, to service side ports (e.g. robot state).
     fn poll_side_inputs(&mut self) {}
 
+    /// With `stages.<name>.warm_up` and the hybrid wait: called once per frame interval,
+    /// shortly before the next frame is due, to run the frame's work on scratch data so the
+    /// frame finds the caches warm. It runs with the hot-path pool armed. Returns false
+    /// where the stage has nothing to warm up (the default): the runner then stops calling.
+    fn warm_up(&mut self) -> bool {
+        false
+    }
+
     /// Called once the stage's ports exist, before the first frame: open side inputs on the
     /// thread's node. A failure stops the stage at start-up.
     fn start(&mut self, env: &StageEnv) -> Result<(), PipelineError> {
@@ -194,6 +202,29 @@ pub struct StageOutcome {
 /// Frames a stage processes before its page faults are counted: the first touches of its
 /// output samples and of a library's buffers fault once, by design.
 pub const PAGE_FAULT_WARMUP_FRAMES: u64 = 10;
+
+/// A running mean with weight 1/8 for each new value; the first value sets it.
+#[derive(Debug, Default, Clone, Copy)]
+struct RunningMean(u64);
+
+impl RunningMean {
+    fn observe(&mut self, value: u64) {
+        self.0 = if self.0 == 0 {
+            value
+        } else {
+            (self.0 * 7 + value) / 8
+        };
+    }
+
+    fn get(self) -> u64 {
+        self.0
+    }
+}
+
+/// `warm_up` runs only where the mean interval between frames is over this many warm-ups
+/// (the thread would otherwise idle for over twice the warm-up's work): at higher rates the
+/// thread hardly sleeps and a warm-up would take the core from the frames.
+pub const WARM_UP_IDLE_FACTOR: u64 = 3;
 
 /// The calling thread's allocation and page-fault counters when a frame's processing began.
 #[derive(Debug, Clone, Copy)]
@@ -434,6 +465,11 @@ where
     let mut arrivals = ArrivalPredictor::new();
     let mut wake_lead = WakeLead::default();
     let mut spin_payoff = SpinPayoff::default();
+    // `warm_up`: the window last warmed for (its opening, ns), and the stage's work per run, a
+    // running average over frames and warm-ups alike (a warm-up does a frame's work), ns.
+    let mut warm_up = settings.cfg.warm_up;
+    let mut warmed_window = 0u64;
+    let mut work_ns = RunningMean::default();
     let wait_for = |timeout: Duration| {
         let _ = waitset.wait_and_process_once_with_timeout(
             |_| {
@@ -453,10 +489,45 @@ where
             PollMode::Hybrid => {
                 let now = now_ns();
                 let max_sleep_ns = STOP_POLL.as_nanos() as u64;
+                // How long before the window a warm-up starts: its expected work with a
+                // quarter's margin (frames after a warm-up run faster than the warm-up).
+                let warm_up_ns = work_ns.get() * 5 / 4;
+                // Warm up once per predicted window, early enough to end before it opens, then
+                // spin through the window: sleeping again would let the caches go cold. Only
+                // where the thread would otherwise idle for over twice a warm-up: at higher
+                // rates it hardly sleeps, and the warm-up would take the core from the frames.
+                let idles_long = arrivals
+                    .mean_interval_ns()
+                    .is_some_and(|interval| interval > WARM_UP_IDLE_FACTOR * warm_up_ns);
+                let warm_window = (warm_up && idles_long)
+                    .then(|| arrivals.spin_window_ns(settings.cfg.spin_us))
+                    .flatten()
+                    .filter(|(open, _)| *open != warmed_window);
+                if let Some((open, close)) = warm_window {
+                    let start = open.saturating_sub(wake_lead.lead_ns() + warm_up_ns);
+                    if (start..open).contains(&now) && !input.has_samples() {
+                        warmed_window = open;
+                        let _hot_path = pool_alloc::Armed::begin();
+                        if !stage.warm_up() {
+                            warm_up = false;
+                            continue;
+                        }
+                        thread.report.warm_ups += 1;
+                        work_ns.observe(now_ns() - now);
+                        if input.has_samples() {
+                            thread.report.warm_ups_overlapped += 1;
+                        } else {
+                            spin_until(close, || input.has_samples());
+                        }
+                        input.drain_events();
+                        continue;
+                    }
+                }
+                let warm_lead_ns = if warm_window.is_some() { warm_up_ns } else { 0 };
                 let step = hybrid_step(
                     &arrivals,
                     settings.cfg.spin_us,
-                    wake_lead.lead_ns(),
+                    wake_lead.lead_ns() + warm_lead_ns,
                     now,
                     max_sleep_ns,
                 );
@@ -538,6 +609,7 @@ where
         });
         let queueing_ns = enter.saturating_sub(in_header.publish_time_ns);
         thread.record(leave - enter, queueing_ns, e2e_sample, before);
+        work_ns.observe(leave - enter);
         input.populate_new_segments();
     }
     // Frames still waiting at the stop were delivered and will not be processed: count them

@@ -200,6 +200,12 @@ pub struct StageConfig {
     /// faulted in at start-up, instead of by the system allocator (`dynamo` binary only;
     /// docs/performance.md). 16..=524288.
     pub pool_kib: u64,
+    /// `poll = "hybrid"` only: shortly before the next frame is due, run the stage's work once
+    /// on scratch data (the stage's `warm_up`; the inference stage runs its learned model), so
+    /// the frame finds caches and predictors warm after the thread slept. Costs one extra run
+    /// per frame in CPU time, and runs only while the thread would otherwise idle for over
+    /// twice that; a stage without a warm-up ignores it. Default on (docs/deployment.md).
+    pub warm_up: bool,
 }
 
 /// Default hot-path pool per stage, KiB: room for tract's per-run tensors of the shipped
@@ -216,6 +222,7 @@ impl Default for StageConfig {
             spin_us: DEFAULT_SPIN_US,
             inject_delay_us: 0,
             pool_kib: DEFAULT_POOL_KIB,
+            warm_up: true,
         }
     }
 }
