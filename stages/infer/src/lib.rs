@@ -13,9 +13,8 @@ use dynamo_rt_config::Scorer as ScorerKind;
 /// The inference stage.
 pub struct InferStage {
     scorer: Scorer,
-    /// Scratch input and output of the warm-up run (`stages.infer.warm_up` with the learned
-    /// model), allocated at start-up: a zero tensor costs the model the same work as a real
-    /// one.
+    /// Scratch input and output of the warm-up run (with the learned model), allocated at
+    /// start-up: a zero tensor costs the model the same work as a real one.
     warm_up_scratch: Option<(Box<CropTensor>, Box<AffordanceMaps>)>,
 }
 
@@ -23,13 +22,13 @@ impl InferStage {
     /// Build (and validate) the scorer at start-up.
     pub fn new(cfg: &Config) -> Result<Self, PipelineError> {
         let scorer = Scorer::for_config(cfg).map_err(|e| PipelineError::Startup(e.to_string()))?;
-        // Only the learned model gains from a warm-up: the analytic scorers are short.
-        let warm_up_scratch =
-            (cfg.stages.get("infer").warm_up && scorer.kind() == ScorerKind::Model).then(|| {
-                let mut input = boxed_zeroed::<CropTensor>();
-                input.colour = 1; // zero colour channels: the RGB model runs too
-                (input, boxed_zeroed::<AffordanceMaps>())
-            });
+        // Only the learned model gains from a warm-up: the analytic scorers are short. The
+        // runner calls it only where `stages.<name>.warm_up` is on.
+        let warm_up_scratch = (scorer.kind() == ScorerKind::Model).then(|| {
+            let mut input = boxed_zeroed::<CropTensor>();
+            input.colour = 1; // zero colour channels: the RGB model runs too
+            (input, boxed_zeroed::<AffordanceMaps>())
+        });
         Ok(Self {
             scorer,
             warm_up_scratch,
