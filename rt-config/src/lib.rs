@@ -289,7 +289,8 @@ pub struct CameraConfig {
     pub source: CameraSource,
     /// Recording directory for `source = "replay"`.
     pub replay_dir: String,
-    /// Loop the recording when it ends.
+    /// Loop the recording when it ends (from memory after the first pass when its decoded
+    /// frames fit in 256 MiB).
     pub replay_loop: bool,
     /// Seed of the first synthetic scene; scene k uses seed + k.
     pub seed: u64,

@@ -81,12 +81,9 @@ impl Source for SyntheticSource {
 }
 
 /// A recording streamed from disk ([`stream::FrameStream`]): frame 0 read at start-up, the
-/// rest decoded a few frames ahead.
+/// rest decoded a few frames ahead (a looped recording that fits in memory, once).
 pub struct ReplaySource {
     stream: stream::FrameStream,
-    /// The frame being published and the one before (returned to be dropped off the hot path
-    /// by keeping it until the next swap).
-    current: Option<stream::StreamedFrame>,
 }
 
 impl ReplaySource {
@@ -108,10 +105,7 @@ impl ReplaySource {
                 capacity,
             )?;
         }
-        Ok(Self {
-            stream,
-            current: None,
-        })
+        Ok(Self { stream })
     }
 
     /// Frames in the recording.
@@ -139,8 +133,6 @@ impl Source for ReplaySource {
         {
             stream::Next::Frame(f) => {
                 f.frame.write_into(sequence, capture_time_ns, out);
-                // The previous frame's buffers are freed here, one frame later.
-                self.current = Some(f);
                 Ok(true)
             }
             stream::Next::End => Ok(false),
@@ -148,7 +140,6 @@ impl Source for ReplaySource {
     }
 
     fn stop(&mut self) {
-        self.current = None;
         self.stream.close();
     }
 }

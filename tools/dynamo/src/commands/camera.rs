@@ -94,7 +94,7 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
                 capacity,
             ))?;
         }
-        ReplaySource::Directory(stream)
+        ReplaySource::Directory(Box::new(stream))
     };
     let len = source.len() as u64;
     let default_period = (1e9 / cfg.pipeline.camera_rate_hz) as u64;
@@ -168,7 +168,7 @@ pub fn replay(a: ReplayArgs) -> Result<ExitCode> {
 /// Where `dynamo replay` takes frames from.
 enum ReplaySource {
     /// A recording directory, decoded ahead.
-    Directory(FrameStream),
+    Directory(Box<FrameStream>),
     /// The raw camera samples of an MCAP recording.
     Mcap {
         frames: Vec<dynamo_io::mcap_log::RecordedCamera>,
@@ -181,7 +181,7 @@ enum ReplaySource {
 
 /// One frame to publish.
 enum ReplayItem<'a> {
-    Decoded(dynamo_capture::stream::StreamedFrame),
+    Decoded(&'a dynamo_capture::stream::StreamedFrame),
     Raw(&'a dynamo_io::mcap_log::RecordedCamera),
 }
 
