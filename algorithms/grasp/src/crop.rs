@@ -351,6 +351,145 @@ fn target_stats_counts<D: DepthMetres>(
     ))
 }
 
+/// The grid columns' image columns (-1 = outside) and ray directions, and the range of grid
+/// columns inside the image.
+struct ColumnMap<'a> {
+    u: &'a [i64; GRID],
+    nx: &'a [f32; GRID],
+    inside: std::ops::Range<usize>,
+}
+
+/// One grid row of the tensor's planes.
+struct GridRow<'a> {
+    xs: &'a mut [f32],
+    ys: &'a mut [f32],
+    zs: &'a mut [f32],
+    ms: &'a mut [f32],
+    vs: &'a mut [u8],
+}
+
+impl GridRow<'_> {
+    /// Cells without a surface: x = y = 0, z = `fill`, mask 0, not valid.
+    fn fill_invalid(&mut self, cells: std::ops::Range<usize>, fill: f32) {
+        self.xs[cells.clone()].fill(0.0);
+        self.ys[cells.clone()].fill(0.0);
+        self.zs[cells.clone()].fill(fill);
+        self.ms[cells.clone()].fill(0.0);
+        self.vs[cells].fill(0);
+    }
+
+    /// One cell from its depth (when valid) and whether it is the target's.
+    #[inline]
+    fn set(&mut self, c: usize, depth: Option<f32>, is_target: bool, nx: f32, ny: f32, fill: f32) {
+        let (x, y, z) = match depth {
+            Some(d) => (nx * d, ny * d, d),
+            None => (0.0, 0.0, fill),
+        };
+        self.xs[c] = x;
+        self.ys[c] = y;
+        self.zs[c] = z;
+        self.ms[c] = if is_target { 1.0 } else { 0.0 };
+        self.vs[c] = depth.is_some() as u8;
+    }
+
+    /// The row's cells inside the image from integer depth; returns its target cells.
+    #[allow(clippy::too_many_arguments)]
+    fn gather_counts(
+        &mut self,
+        cols: &ColumnMap,
+        ny: f32,
+        depth_row: &[u16],
+        unit_m: f32,
+        valid: &std::ops::Range<u32>,
+        mask_row: &[u8],
+        target: u8,
+        fill: f32,
+    ) -> u32 {
+        // Zipped slices, not indices: no bounds check per cell, and the selects below compile
+        // to blends rather than branches.
+        let r = cols.inside.clone();
+        let cells = cols.u[r.clone()]
+            .iter()
+            .zip(&cols.nx[r.clone()])
+            .zip(self.xs[r.clone()].iter_mut())
+            .zip(self.ys[r.clone()].iter_mut())
+            .zip(self.zs[r.clone()].iter_mut())
+            .zip(self.ms[r.clone()].iter_mut())
+            .zip(self.vs[r].iter_mut());
+        let mut n = 0;
+        for ((((((&u, &nx), x), y), z), m), v) in cells {
+            let k = u as usize;
+            let count = depth_row[k] as u32;
+            let ok = valid.contains(&count);
+            let is_target = ok & (mask_row[k] == target);
+            let d = count as f32 * unit_m;
+            *x = if ok { nx * d } else { 0.0 };
+            *y = if ok { ny * d } else { 0.0 };
+            *z = if ok { d } else { fill };
+            *m = if is_target { 1.0 } else { 0.0 };
+            *v = ok as u8;
+            n += is_target as u32;
+        }
+        n
+    }
+
+    /// The same for any depth source.
+    #[allow(clippy::too_many_arguments)]
+    fn gather_generic<D: DepthMetres>(
+        &mut self,
+        cols: &ColumnMap,
+        ny: f32,
+        img: &ImageView<D>,
+        row_base: usize,
+        cfg: &CropConfig,
+        mask_row: &[u8],
+        target: u8,
+        fill: f32,
+    ) -> u32 {
+        let mut n = 0;
+        for c in cols.inside.clone() {
+            let k = cols.u[c] as usize;
+            let d = img.depth.depth_m(row_base + k);
+            let ok = valid_depth(d, cfg);
+            let is_target = ok && mask_row[k] == target;
+            self.set(c, ok.then_some(d), is_target, cols.nx[c], ny, fill);
+            n += is_target as u32;
+        }
+        n
+    }
+}
+
+/// The depth counts [`valid_depth`] accepts at `unit_m` (> 0): a range, since count x unit
+/// only grows with the count, found by bisection on the very test so both agree exactly.
+fn valid_count_range(unit_m: f32, cfg: &CropConfig) -> std::ops::Range<u32> {
+    let depth = |c: u32| c as f32 * unit_m;
+    let near_enough = |c: u32| {
+        let z = depth(c);
+        z > 0.0 && (z as f64) >= cfg.min_depth_m
+    };
+    let not_too_far = |c: u32| {
+        let z = depth(c);
+        z.is_finite() && (z as f64) <= cfg.max_depth_m
+    };
+    let start = first_true(near_enough);
+    let end = first_true(|c| !not_too_far(c));
+    start..end.max(start)
+}
+
+/// The least count in 0..=65535 at which `pred` (false then true) holds; 65536 if none.
+fn first_true(pred: impl Fn(u32) -> bool) -> u32 {
+    let (mut lo, mut hi) = (0u32, u16::MAX as u32 + 1);
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        if pred(mid) {
+            hi = mid;
+        } else {
+            lo = mid + 1;
+        }
+    }
+    lo
+}
+
 /// The metric crop (see the module docs).
 pub fn crop_metric<D: DepthMetres>(
     img: &ImageView<D>,
@@ -382,39 +521,53 @@ pub fn crop_metric<D: DepthMetres>(
             col_nx[c] = (ui as f32 - cx) / fx;
         }
     }
+    // The columns inside the image are contiguous (u grows with the column).
+    let first_in = col_u.iter().position(|&u| u >= 0).unwrap_or(GRID);
+    let end_in = col_u
+        .iter()
+        .rposition(|&u| u >= 0)
+        .map_or(first_in, |c| c + 1);
+    let cols = ColumnMap {
+        u: &col_u,
+        nx: &col_nx,
+        inside: first_in..end_in,
+    };
+    // Integer depth: validity is a range of counts, tested without floating point.
+    let counts = img
+        .depth
+        .as_counts()
+        .filter(|&(_, unit)| unit.is_finite() && unit > 0.0)
+        .map(|(counts, unit)| (counts, unit, valid_count_range(unit, cfg)));
+    let (x_plane, rest) = out.data.split_at_mut(GRID_CELLS);
+    let (y_plane, rest) = rest.split_at_mut(GRID_CELLS);
+    let (z_plane, rest) = rest.split_at_mut(GRID_CELLS);
+    let mask_plane = &mut rest[..GRID_CELLS];
+    let rows = x_plane
+        .chunks_exact_mut(GRID)
+        .zip(y_plane.chunks_exact_mut(GRID))
+        .zip(z_plane.chunks_exact_mut(GRID))
+        .zip(mask_plane.chunks_exact_mut(GRID))
+        .zip(out.valid.chunks_exact_mut(GRID));
     let mut target_cells = 0u32;
-    for r in 0..GRID {
+    for (r, ((((xs, ys), zs), ms), vs)) in rows.enumerate() {
+        let mut row = GridRow { xs, ys, zs, ms, vs };
         let vi = (origin_v + r as f32 * step).round() as i64;
-        let row_inside = vi >= 0 && vi < h;
-        let ny = (vi as f32 - cy) / fy;
-        let row_base = if row_inside {
-            vi as usize * img.width
-        } else {
-            0
-        };
-        for c in 0..GRID {
-            let cell = r * GRID + c;
-            let mut valid = false;
-            let mut is_target = false;
-            let (mut x, mut y, mut z) = (0.0, 0.0, fill);
-            if row_inside && col_u[c] >= 0 {
-                let i = row_base + col_u[c] as usize;
-                let d = img.depth.depth_m(i);
-                if valid_depth(d, cfg) {
-                    valid = true;
-                    is_target = img.mask[i] == t;
-                    x = col_nx[c] * d;
-                    y = ny * d;
-                    z = d;
-                }
-            }
-            out.data[cell] = x;
-            out.data[GRID_CELLS + cell] = y;
-            out.data[2 * GRID_CELLS + cell] = z;
-            out.data[3 * GRID_CELLS + cell] = if is_target { 1.0 } else { 0.0 };
-            out.valid[cell] = valid as u8;
-            target_cells += is_target as u32;
+        if vi < 0 || vi >= h {
+            row.fill_invalid(0..GRID, fill);
+            continue;
         }
+        let ny = (vi as f32 - cy) / fy;
+        let base = vi as usize * img.width;
+        let mask_row = &img.mask[base..base + img.width];
+        row.fill_invalid(0..cols.inside.start, fill);
+        row.fill_invalid(cols.inside.end..GRID, fill);
+        target_cells += match counts {
+            Some((counts, unit, ref valid)) => {
+                let depth_row = &counts[base..base + img.width];
+                row.gather_counts(&cols, ny, depth_row, unit, valid, mask_row, t, fill)
+            }
+            None => row.gather_generic(&cols, ny, img, base, cfg, mask_row, t, fill),
+        };
     }
     if target_cells == 0 {
         return Err(RejectReason::NoValidDepth);
@@ -675,6 +828,81 @@ mod tests {
             }
         }
         assert!(a.target_cells > 20_000);
+    }
+
+    #[test]
+    fn the_valid_count_range_is_exactly_the_counts_valid_depth_accepts() {
+        // Units of real cameras (L515 0.25 mm, D4xx 1 mm, 0.1 mm) and odd ones; the bounds
+        // where count x unit lands on min_depth_m or max_depth_m must agree to the count.
+        for unit in [0.00025f32, 0.001, 0.0001, 0.000_123_4, 0.05, 1.0e-6] {
+            for (min, max) in [(0.1, 2.0), (0.25, 1.5), (0.0, 100.0), (1.0, 0.5)] {
+                let cfg = CropConfig {
+                    min_depth_m: min,
+                    max_depth_m: max,
+                    ..CropConfig::default()
+                };
+                let range = valid_count_range(unit, &cfg);
+                for c in 0..=u16::MAX as u32 {
+                    assert_eq!(
+                        range.contains(&c),
+                        valid_depth(c as f32 * unit, &cfg),
+                        "unit {unit} min {min} max {max} count {c} range {range:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_window_over_the_image_edge_is_the_same_from_counts_and_metres() {
+        // The target against the top-left corner: rows and columns of the window fall outside.
+        let (w, h) = (640usize, 480usize);
+        let mut d = vec![(0.9 / 0.00025) as u16; w * h];
+        let mut m = vec![0u8; w * h];
+        for v in 0..60 {
+            for u in 0..80 {
+                d[v * w + u] = ((0.45 + 0.001 * u as f32) / 0.00025) as u16;
+                m[v * w + u] = 3;
+            }
+        }
+        let metres: Vec<f32> = d.iter().map(|&c| c as f32 * 0.00025).collect();
+        let cfg = CropConfig::default();
+        let mut scratch = CropScratch::new();
+        let view_c = ImageView {
+            width: w,
+            height: h,
+            intrinsics: [500.0, 500.0, 320.0, 240.0],
+            depth: CountsDepth {
+                counts: &d,
+                unit_m: 0.00025,
+            },
+            mask: &m,
+            target_id: 3,
+        };
+        let view_m = ImageView {
+            width: w,
+            height: h,
+            intrinsics: view_c.intrinsics,
+            depth: MetresDepth(&metres),
+            mask: &m,
+            target_id: 3,
+        };
+        let mut a = boxed_zeroed::<CropTensor>();
+        let mut b = boxed_zeroed::<CropTensor>();
+        // Stale contents must not survive in the cells outside the image.
+        a.data.fill(7.0);
+        a.valid.fill(1);
+        crop_metric(&view_c, &cfg, &mut scratch, &mut a).unwrap();
+        crop_metric(&view_m, &cfg, &mut scratch, &mut b).unwrap();
+        assert_eq!(a.data[..4 * GRID_CELLS], b.data[..4 * GRID_CELLS]);
+        assert_eq!(a.valid[..], b.valid[..]);
+        assert_eq!(a.target_cells, b.target_cells);
+        // Cell (0, 0) lies left of and above the image: no surface, the fill depth.
+        assert!(a.grid_to_pixel.origin_u < -0.5 && a.grid_to_pixel.origin_v < -0.5);
+        assert_eq!(a.valid[0], 0);
+        assert_eq!(a.data[0], 0.0);
+        assert_eq!(a.data[2 * GRID_CELLS], cfg.invalid_fill_depth_m as f32);
+        assert_eq!(a.data[3 * GRID_CELLS], 0.0);
     }
 
     #[test]
