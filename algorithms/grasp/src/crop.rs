@@ -378,32 +378,16 @@ impl GridRow<'_> {
         self.vs[cells].fill(0);
     }
 
-    /// One cell from its depth (when valid) and whether it is the target's.
-    #[inline]
-    fn set(&mut self, c: usize, depth: Option<f32>, is_target: bool, nx: f32, ny: f32, fill: f32) {
-        let (x, y, z) = match depth {
-            Some(d) => (nx * d, ny * d, d),
-            None => (0.0, 0.0, fill),
-        };
-        self.xs[c] = x;
-        self.ys[c] = y;
-        self.zs[c] = z;
-        self.ms[c] = if is_target { 1.0 } else { 0.0 };
-        self.vs[c] = depth.is_some() as u8;
-    }
-
-    /// The row's cells inside the image from integer depth; returns its target cells.
-    #[allow(clippy::too_many_arguments)]
-    fn gather_counts(
+    /// The row's cells inside the image; `surface(k)` is the depth at image column `k` of
+    /// this row when valid. Returns the row's target cells.
+    fn gather(
         &mut self,
         cols: &ColumnMap,
         ny: f32,
-        depth_row: &[u16],
-        unit_m: f32,
-        valid: &std::ops::Range<u32>,
         mask_row: &[u8],
         target: u8,
         fill: f32,
+        surface: impl Fn(usize) -> Option<f32>,
     ) -> u32 {
         // Zipped slices, not indices: no bounds check per cell, and the selects below compile
         // to blends rather than branches.
@@ -419,40 +403,15 @@ impl GridRow<'_> {
         let mut n = 0;
         for ((((((&u, &nx), x), y), z), m), v) in cells {
             let k = u as usize;
-            let count = depth_row[k] as u32;
-            let ok = valid.contains(&count);
+            let depth = surface(k);
+            let ok = depth.is_some();
+            let d = depth.unwrap_or(0.0);
             let is_target = ok & (mask_row[k] == target);
-            let d = count as f32 * unit_m;
             *x = if ok { nx * d } else { 0.0 };
             *y = if ok { ny * d } else { 0.0 };
             *z = if ok { d } else { fill };
             *m = if is_target { 1.0 } else { 0.0 };
             *v = ok as u8;
-            n += is_target as u32;
-        }
-        n
-    }
-
-    /// The same for any depth source.
-    #[allow(clippy::too_many_arguments)]
-    fn gather_generic<D: DepthMetres>(
-        &mut self,
-        cols: &ColumnMap,
-        ny: f32,
-        img: &ImageView<D>,
-        row_base: usize,
-        cfg: &CropConfig,
-        mask_row: &[u8],
-        target: u8,
-        fill: f32,
-    ) -> u32 {
-        let mut n = 0;
-        for c in cols.inside.clone() {
-            let k = cols.u[c] as usize;
-            let d = img.depth.depth_m(row_base + k);
-            let ok = valid_depth(d, cfg);
-            let is_target = ok && mask_row[k] == target;
-            self.set(c, ok.then_some(d), is_target, cols.nx[c], ny, fill);
             n += is_target as u32;
         }
         n
@@ -564,9 +523,14 @@ pub fn crop_metric<D: DepthMetres>(
         target_cells += match counts {
             Some((counts, unit, ref valid)) => {
                 let depth_row = &counts[base..base + img.width];
-                row.gather_counts(&cols, ny, depth_row, unit, valid, mask_row, t, fill)
+                row.gather(&cols, ny, mask_row, t, fill, |k| {
+                    let count = depth_row[k] as u32;
+                    valid.contains(&count).then_some(count as f32 * unit)
+                })
             }
-            None => row.gather_generic(&cols, ny, img, base, cfg, mask_row, t, fill),
+            None => row.gather(&cols, ny, mask_row, t, fill, |k| {
+                Some(img.depth.depth_m(base + k)).filter(|&d| valid_depth(d, cfg))
+            }),
         };
     }
     if target_cells == 0 {
