@@ -93,7 +93,7 @@ pub struct StageRow {
     pub pooled_allocations_per_frame: Option<f64>,
     /// Page faults per processed frame after the first ten (None = no frame past those).
     pub page_faults_per_frame: Option<f64>,
-    /// Warm-up runs (`stages.<name>.warm_up`), and those a frame arrived during.
+    /// Warm-up runs (`stages.<name>.warm_up`).
     pub warm_ups: u64,
     /// Warm-ups a frame arrived during (it waited for the warm-up's end).
     pub warm_ups_overlapped: u64,

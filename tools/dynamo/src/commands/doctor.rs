@@ -80,7 +80,6 @@ fn shm_needed(cfg: &dynamo_rt_config::Config) -> u64 {
     edges + bytes(RobotState::QOS, std::mem::size_of::<RobotState>())
 }
 
-/// `dynamo doctor`
 /// The cores' idle states against `pipeline.cpu_latency_us` (docs/deployment.md, "Idle
 /// states"): which cpuidle driver decides them, the PM QoS target in force, and whether the
 /// request the configuration asks for can be made.
@@ -119,6 +118,7 @@ fn idle_states_check(cfg: &dynamo_rt_config::Config, needs_rt: bool) -> Check {
     }
 }
 
+/// `dynamo doctor`: each check of the machine against the configuration, and the exit code.
 pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config)?;
     let mut checks = Vec::new();
