@@ -546,6 +546,11 @@ pub struct InferConfig {
     /// Threads for tract's matrix multiplications (1 = single-threaded, the default: on the
     /// shipped model a second thread does not pay; see `dynamo bench infer`).
     pub threads: usize,
+    /// Run the models' stride-1 3x3 convolutions and those whose kernel equals their stride by
+    /// dynamo's direct AVX2 kernels (on x86-64 CPUs with AVX2 and FMA; elsewhere tract's own)
+    /// instead of tract's im2col and matmul: 1.3-1.4x faster inference on the shipped model
+    /// (docs/performance.md). false = tract's plan throughout.
+    pub direct_convolutions: bool,
     /// Radius of the local plane fit that gives each rim point's height in S_deform, metres
     /// (averages the depth noise instead of reading one pixel).
     pub rim_fit_radius_m: f64,
@@ -565,6 +570,7 @@ impl Default for InferConfig {
             model_path: String::new(),
             builtin_model: BuiltinModel::DynamoGrasp,
             threads: 1,
+            direct_convolutions: true,
             rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,
             wrench_mass_kg: 0.3,

@@ -16,6 +16,7 @@ pub mod candidates;
 pub mod crop;
 pub mod dbscan;
 pub mod decider;
+pub mod direct_conv;
 pub mod normals;
 pub mod onnx;
 pub mod planner;

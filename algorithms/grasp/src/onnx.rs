@@ -5,14 +5,17 @@
 //! missing or unreadable file, not an ONNX protobuf (or truncated), more or fewer than one
 //! input or output, an input declared with another shape than 1x4x256x256 or a non-float type,
 //! an output that is not 1x1x256x256 (affordance) or 1x3x256x256 (affordance, roll, pitch).
-//! Then the model is optimised for the fixed input, one state is spawned and two warm-up runs
-//! are made.
+//! Then the model is simplified for the fixed input, its convolutions that
+//! [`crate::direct_conv`]'s kernels take are handed to them (on x86-64 with AVX2 and FMA,
+//! unless [`LoadOptions::direct_convolutions`] is off), the rest is optimised by tract, one
+//! state is spawned and two warm-up runs are made.
 //!
 //! Per frame: the tensor's 4x256x256 floats are copied into tract's preallocated input (tract
 //! takes its inputs as owned tensors), the plan runs, and the output maps are copied into the
 //! loaned affordance sample. tract allocates inside a run (its intermediate tensors); the
 //! stage's `allocs/f` column reports how many.
 
+use crate::direct_conv::Substitution;
 use dynamo_contract::{
     AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS, MAX_MAPS, TENSOR_CHANNELS,
     TENSOR_CHANNELS_RGB,
@@ -32,6 +35,37 @@ pub struct OnnxModel {
     output_name: String,
     /// tract's matmul executor for this model's runs (single-threaded unless asked).
     executor: Executor,
+    /// The convolutions run by dynamo's direct kernels ([`crate::direct_conv`]).
+    direct: Substitution,
+}
+
+/// How a model is prepared at load.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Threads for tract's matmuls (1 = single-threaded).
+    pub threads: usize,
+    /// Run the convolutions [`crate::direct_conv`] takes by its AVX2 kernels (where the CPU
+    /// has AVX2 and FMA) instead of tract's im2col and matmul.
+    pub direct_convolutions: bool,
+}
+
+impl LoadOptions {
+    /// The options the inference settings ask for.
+    pub fn of(cfg: &dynamo_rt_config::InferConfig) -> Self {
+        Self {
+            threads: cfg.threads,
+            direct_convolutions: cfg.direct_convolutions,
+        }
+    }
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self {
+            threads: 1,
+            direct_convolutions: true,
+        }
+    }
 }
 
 /// How many threads tract's matrix multiplications may use (tract-linalg's multithread-mm;
@@ -78,13 +112,35 @@ impl OnnxModel {
 
     /// [`OnnxModel::load`] with `threads` for tract's matmuls.
     pub fn load_with_threads(path: &Path, threads: usize) -> Result<Self, ModelError> {
+        let options = LoadOptions {
+            threads,
+            ..LoadOptions::default()
+        };
+        Self::load_with(path, &options)
+    }
+
+    /// [`OnnxModel::load`] with every load option.
+    pub fn load_with(path: &Path, options: &LoadOptions) -> Result<Self, ModelError> {
         let bytes = dynamo_rt_config::files::read_bounded(path, MAX_MODEL_BYTES)
             .map_err(|e| startup(path, format!("cannot read the file: {e}")))?;
-        Self::from_bytes(&bytes, path, threads)
+        Self::from_bytes_with(&bytes, path, options)
     }
 
     /// Validate and prepare a model from its bytes; `path` names it in messages.
     pub fn from_bytes(bytes: &[u8], path: &Path, threads: usize) -> Result<Self, ModelError> {
+        let options = LoadOptions {
+            threads,
+            ..LoadOptions::default()
+        };
+        Self::from_bytes_with(bytes, path, &options)
+    }
+
+    /// [`OnnxModel::from_bytes`] with every load option.
+    pub fn from_bytes_with(
+        bytes: &[u8],
+        path: &Path,
+        options: &LoadOptions,
+    ) -> Result<Self, ModelError> {
         if bytes.is_empty() {
             return Err(startup(path, "the file is empty"));
         }
@@ -171,6 +227,15 @@ impl OnnxModel {
                 ),
             ));
         }
+        let mut typed = typed
+            .into_decluttered()
+            .map_err(|e| startup(path, format!("simplification failed: {e}")))?;
+        let direct = if options.direct_convolutions {
+            crate::direct_conv::substitute_direct_convolutions(&mut typed)
+                .map_err(|e| startup(path, format!("direct convolutions: {e}")))?
+        } else {
+            Substitution::default()
+        };
         let plan = typed
             .into_optimized()
             .map_err(|e| startup(path, format!("optimisation failed: {e}")))?
@@ -183,7 +248,8 @@ impl OnnxModel {
             channels: want_in[1],
             input_name,
             output_name,
-            executor: executor_for(threads),
+            executor: executor_for(options.threads),
+            direct,
         };
         for _ in 0..2 {
             let input = Tensor::zero::<f32>(&want_in).map_err(|e| startup(path, e))?;
@@ -214,6 +280,12 @@ impl OnnxModel {
     /// Input channels: 4 (x, y, z, mask) or 7 (with r, g, b).
     pub fn input_channels(&self) -> usize {
         self.channels
+    }
+
+    /// The convolutions run by dynamo's direct kernels (none where the CPU lacks AVX2 and FMA
+    /// or the option is off).
+    pub fn direct_convolutions(&self) -> &Substitution {
+        &self.direct
     }
 
     /// The input and output node names.

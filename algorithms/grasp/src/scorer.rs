@@ -102,15 +102,15 @@ impl Scorer {
         let model = match cfg.scorer {
             ScorerKind::Model if cfg.model_path.is_empty() => {
                 let (bytes, name) = builtin_model(cfg.builtin_model);
-                Some(onnx::OnnxModel::from_bytes(
+                Some(onnx::OnnxModel::from_bytes_with(
                     bytes,
                     std::path::Path::new(name),
-                    cfg.threads,
+                    &onnx::LoadOptions::of(cfg),
                 )?)
             }
-            ScorerKind::Model => Some(onnx::OnnxModel::load_with_threads(
+            ScorerKind::Model => Some(onnx::OnnxModel::load_with(
                 std::path::Path::new(&cfg.model_path),
-                cfg.threads,
+                &onnx::LoadOptions::of(cfg),
             )?),
             _ => None,
         };

@@ -2,9 +2,10 @@
 //! k = f, stride-f convolution, which tract plans as a matmul over a lazily gathered input,
 //! never PixelUnshuffle + 1x1 (planned as MoveAxis copies of whole activations, 31 % of the
 //! run: docs/performance.md). A re-export in the slow form fails here, not only in a bench.
+//! It holds for tract's own plan, the one CPUs without AVX2 run (`direct_convolutions` off).
 
 use dynamo_contract::{boxed_zeroed, CropTensor};
-use dynamo_grasp::onnx::OnnxModel;
+use dynamo_grasp::onnx::{LoadOptions, OnnxModel};
 use dynamo_grasp::scorer::builtin_model;
 use dynamo_rt_config::BuiltinModel;
 use std::path::Path;
@@ -18,7 +19,12 @@ fn table_3_4_models_plan_no_block_transposes_in_the_encoder() {
         BuiltinModel::DynamoGraspNoPenalty,
     ] {
         let (bytes, name) = builtin_model(which);
-        let mut model = OnnxModel::from_bytes(bytes, Path::new(name), 1).expect("model loads");
+        let options = LoadOptions {
+            threads: 1,
+            direct_convolutions: false,
+        };
+        let mut model =
+            OnnxModel::from_bytes_with(bytes, Path::new(name), &options).expect("model loads");
         let nodes = model.profile(&t, 1).expect("model runs");
         let moves: Vec<&str> = nodes
             .iter()

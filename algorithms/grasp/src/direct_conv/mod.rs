@@ -1,0 +1,397 @@
+//! Direct convolutions for x86-64 CPUs with AVX2 and FMA, put into tract's plan in place of the
+//! affordance models' convolutions.
+//!
+//! Why: tract lowers every convolution to im2col and its packed matrix product. On the AVX2
+//! parts we measured (docs/performance.md, "Direct convolutions") that ran the models' 3x3
+//! convolutions at 33-37 G multiply-accumulates per second and the 4x4 stride-4 stem at 14,
+//! where onnxruntime's direct NCHWc convolutions run near the core's peak. Both shapes the
+//! models use need no im2col: a stride-1 3x3 convolution reads, for each tap, the same 16
+//! consecutive input pixels as 16 consecutive outputs ([`conv3x3`]), and a convolution whose
+//! kernel equals its stride is one matrix product over non-overlapping patches
+//! ([`patchify`]). Both broadcast one weight per output channel into 12 accumulators, which
+//! keeps both FMA pipes of a Zen 3 or Skylake core busy. tract has no such lowering for x86
+//! (its direct spatial convolution is for rows of 128 pixels and more), and its op API lets a
+//! model carry one, so it lives here; the report for tract upstream is in docs/performance.md.
+//!
+//! [`substitute_direct_convolutions`] runs at model load on the decluttered model: every `Conv`
+//! node one of the two kernels takes (f32, NCHW, batch 1, one group, constant weights, the
+//! shapes each kernel's `supported` names) becomes a [`DirectConv`] node, with the `Max(x, 0)`
+//! that ONNX's Relu becomes folded into it when it is the convolution's only reader. The rest of
+//! the plan, and every convolution neither kernel takes, stay tract's. Sums run in another
+//! order than tract's, so outputs differ from tract's plan by float rounding (the tests bound it
+//! against each kernel's definition and against tract on the shipped model).
+
+pub mod conv3x3;
+pub mod patchify;
+
+use conv3x3::{Conv3x3, Conv3x3Geometry};
+use patchify::{PatchGeometry, Patchify};
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// Output pixels per segment or panel: two 8-lane registers.
+const SEGMENT_PX: usize = 16;
+
+/// Whether this CPU runs the kernels (x86-64 with AVX2 and FMA); elsewhere every convolution
+/// stays tract's.
+pub fn cpu_supported() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Output channels per block: the largest of 6, 4, 2, 1 that divides `c_out` (6 and 4 give 12
+/// and 8 accumulators of two registers each).
+fn block_rows(c_out: usize) -> usize {
+    [6, 4, 2, 1]
+        .into_iter()
+        .find(|r| c_out.is_multiple_of(*r))
+        .unwrap_or(1)
+}
+
+/// Which kernel a [`DirectConv`] runs.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DirectKernel {
+    /// Stride 1, 3x3, any padding and dilation.
+    Conv3x3(Conv3x3),
+    /// Kernel = stride, no padding.
+    Patchify(Patchify),
+}
+
+/// One convolution of tract's plan run by a direct kernel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DirectConv {
+    /// The kernel with its packed weights.
+    pub kernel: DirectKernel,
+    /// `[c_in, h_in, w_in]` of the input (batch 1).
+    input_chw: [usize; 3],
+    /// `[c_out, h_out, w_out]` of the output.
+    output_chw: [usize; 3],
+}
+
+/// Weights and biases come from a model that passed its load checks (no NaN reaches an
+/// output), so equality of their floats is an equivalence.
+impl Eq for DirectConv {}
+
+impl DirectConv {
+    fn new(kernel: DirectKernel) -> Self {
+        let (input_chw, output_chw) = match &kernel {
+            DirectKernel::Conv3x3(k) => {
+                let g = &k.geometry;
+                ([g.c_in, g.h_in, g.w_in], [g.c_out, g.h_out(), g.w_out()])
+            }
+            DirectKernel::Patchify(k) => {
+                let g = &k.geometry;
+                ([g.c_in, g.h_in, g.w_in], [g.c_out, g.h_out(), g.w_out()])
+            }
+        };
+        Self {
+            kernel,
+            input_chw,
+            output_chw,
+        }
+    }
+
+    /// Floats of the kernel's scratch (the padded input or the patch panels).
+    fn scratch_len(&self) -> usize {
+        match &self.kernel {
+            DirectKernel::Conv3x3(k) => k.geometry.scratch_len(),
+            DirectKernel::Patchify(k) => k.geometry.scratch_len(),
+        }
+    }
+
+    /// Whether ReLU is folded in.
+    pub fn relu(&self) -> bool {
+        match &self.kernel {
+            DirectKernel::Conv3x3(k) => k.relu,
+            DirectKernel::Patchify(k) => k.relu,
+        }
+    }
+
+    fn set_relu(&mut self, relu: bool) {
+        match &mut self.kernel {
+            DirectKernel::Conv3x3(k) => k.relu = relu,
+            DirectKernel::Patchify(k) => k.relu = relu,
+        }
+    }
+}
+
+impl Op for DirectConv {
+    fn name(&self) -> StaticName {
+        match self.kernel {
+            DirectKernel::Conv3x3(_) => "DirectConv3x3".into(),
+            DirectKernel::Patchify(_) => "DirectPatchify".into(),
+        }
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let [c, h, w] = self.input_chw;
+        let [o, ho, wo] = self.output_chw;
+        Ok(vec![format!(
+            "{c}x{h}x{w} -> {o}x{ho}x{wo}{}",
+            if self.relu() { ", ReLU" } else { "" }
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for DirectConv {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let view = input.try_as_plain_ram()?;
+        let x = view.as_slice::<f32>()?;
+        let [c, h, w] = self.input_chw;
+        ensure!(
+            x.len() == c * h * w,
+            "{}: input of {} floats, expected {}",
+            self.name(),
+            x.len(),
+            c * h * w
+        );
+        let [o, ho, wo] = self.output_chw;
+        // SAFETY: f32 has no invalid bit patterns, and both kernels write every output value
+        // (every row, block and segment, or every panel and block) before anything reads it.
+        let mut output = unsafe { Tensor::uninitialized::<f32>(&[1, o, ho, wo])? };
+        {
+            let mut out_view = output.try_as_plain_ram_mut()?;
+            let out = out_view.as_slice_mut::<f32>()?;
+            with_scratch(self.scratch_len(), |scratch| match &self.kernel {
+                DirectKernel::Conv3x3(k) => k.run(x, scratch, out),
+                DirectKernel::Patchify(k) => k.run(x, scratch, out),
+            });
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+thread_local! {
+    /// The kernels' scratch on this thread, grown to the largest a plan needs on its first run
+    /// and kept: no allocation for it per frame.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Run `f` on `len` floats of this thread's scratch (contents unspecified).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with_borrow_mut(|scratch| {
+        if scratch.len() < len {
+            scratch.resize(len, 0.0);
+        }
+        f(&mut scratch[..len])
+    })
+}
+
+impl TypedOp for DirectConv {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let [c, h, w] = self.input_chw;
+        let expected: TVec<TDim> = tvec![1.into(), c.into(), h.into(), w.into()];
+        ensure!(
+            inputs.len() == 1 && inputs[0].datum_type == f32::datum_type(),
+            "{} takes one f32 input",
+            self.name()
+        );
+        ensure!(
+            *inputs[0].shape == *expected,
+            "{}: input shape {:?}, expected {:?}",
+            self.name(),
+            inputs[0].shape,
+            expected
+        );
+        let [o, ho, wo] = self.output_chw;
+        Ok(tvec!(f32::fact([1, o, ho, wo])))
+    }
+
+    as_op!();
+}
+
+/// What [`substitute_direct_convolutions`] did to a model.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Substitution {
+    /// The convolution nodes now run by a direct kernel, by name, with the kernel's op name.
+    pub replaced: Vec<(String, String)>,
+    /// How many of them took their ReLU in.
+    pub relu_folded: usize,
+}
+
+/// Replace every `Conv` node of a decluttered model that a direct kernel takes (module docs);
+/// a model with none, or a CPU without AVX2 and FMA, is left as it is.
+pub fn substitute_direct_convolutions(model: &mut TypedModel) -> TractResult<Substitution> {
+    let mut done = Substitution::default();
+    if !cpu_supported() {
+        return Ok(done);
+    }
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(conv) = node.op_as::<Conv>() else {
+            continue;
+        };
+        let Some(mut op) = direct_op_for(model, node, conv)? else {
+            continue;
+        };
+        let name = node.name.clone();
+        let relu = relu_reading(model, id)?;
+        op.set_relu(relu.is_some());
+        let kind = op.name().to_string();
+        let mut patch = TypedModelPatch::new(format!("direct convolution {name}"));
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let wire = patch.wire_node(format!("{name}.direct"), op, &[x])?[0];
+        if let Some(relu) = relu {
+            patch.shunt_outside(model, OutletId::new(relu, 0), wire)?;
+            patch.obliterate(relu)?;
+            done.relu_folded += 1;
+        } else {
+            patch.shunt_outside(model, OutletId::new(id, 0), wire)?;
+        }
+        patch.obliterate(id)?;
+        patch.apply(model)?;
+        done.replaced.push((name, kind));
+    }
+    Ok(done)
+}
+
+/// The node computing `max(conv, 0)` when it is the only reader of node `id`'s output.
+fn relu_reading(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
+    let readers = &model.node(id).outputs[0].successors;
+    if readers.len() != 1 || model.output_outlets()?.contains(&OutletId::new(id, 0)) {
+        return Ok(None);
+    }
+    let reader = model.node(readers[0].node);
+    if reader.op.name() != "Max" || reader.inputs.len() != 2 || reader.outputs.len() != 1 {
+        return Ok(None);
+    }
+    let other = reader.inputs[1 - readers[0].slot];
+    let Some(bound) = model.outlet_fact(other)?.konst.clone() else {
+        return Ok(None);
+    };
+    let zero = bound.datum_type() == f32::datum_type()
+        && bound.len() == 1
+        && bound.try_as_plain_ram()?.as_slice::<f32>()?[0] == 0.0;
+    let same_shape = model.outlet_fact(OutletId::new(reader.id, 0))?.shape
+        == model.outlet_fact(OutletId::new(id, 0))?.shape;
+    Ok((zero && same_shape).then_some(reader.id))
+}
+
+/// The direct op for one `Conv` node, or `None` where neither kernel takes it.
+fn direct_op_for(
+    model: &TypedModel,
+    node: &TypedNode,
+    conv: &Conv,
+) -> TractResult<Option<DirectConv>> {
+    let spec = &conv.pool_spec;
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || spec.data_format != DataFormat::NCHW
+        || spec.kernel_shape.len() != 2
+        || node.inputs.len() != 3
+    {
+        return Ok(None);
+    }
+    let x = model.outlet_fact(node.inputs[0])?;
+    let Some(&[1, c_in, h_in, w_in]) = x.shape.as_concrete() else {
+        return Ok(None);
+    };
+    if x.datum_type != f32::datum_type() || c_in != spec.input_channels {
+        return Ok(None);
+    }
+    let (Some(kernel), Some(bias)) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    ) else {
+        return Ok(None);
+    };
+    let c_out = spec.output_channels;
+    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
+    if kernel.datum_type() != f32::datum_type()
+        || bias.datum_type() != f32::datum_type()
+        || kernel.shape() != [c_out, c_in, kh, kw]
+    {
+        return Ok(None);
+    }
+    let kernel = kernel.try_as_plain_ram()?;
+    let weights = kernel.as_slice::<f32>()?;
+    let bias = bias.try_as_plain_ram()?;
+    let bias: Vec<f32> = match bias.as_slice::<f32>()? {
+        [b] => vec![*b; c_out],
+        b if b.len() == c_out => b.to_vec(),
+        _ => return Ok(None),
+    };
+    let (strides, dilations) = (spec.strides(), spec.dilations());
+    let pads = match &spec.padding {
+        PaddingSpec::Valid => Some(([0, 0], [0, 0])),
+        PaddingSpec::Explicit(before, after) if before.len() == 2 && after.len() == 2 => {
+            Some(([before[0], before[1]], [after[0], after[1]]))
+        }
+        _ => None,
+    };
+    let Some((before, after)) = pads else {
+        return Ok(None);
+    };
+    let kernel =
+        if (kh, kw) == (3, 3) && strides.iter().all(|&s| s == 1) && dilations[0] == dilations[1] {
+            let g = Conv3x3Geometry {
+                c_in,
+                c_out,
+                h_in,
+                w_in,
+                pad_top: before[0],
+                pad_bottom: after[0],
+                pad_left: before[1],
+                pad_right: after[1],
+                dilation: dilations[0],
+            };
+            Conv3x3::new(g, weights, &bias, false).map(DirectKernel::Conv3x3)
+        } else if kh == kw
+            && strides.iter().all(|&s| s == kh)
+            && dilations.iter().all(|&d| d == 1)
+            && before == [0, 0]
+            && after == [0, 0]
+        {
+            let g = PatchGeometry {
+                c_in,
+                c_out,
+                h_in,
+                w_in,
+                factor: kh,
+            };
+            Patchify::new(g, weights, &bias, false).map(DirectKernel::Patchify)
+        } else {
+            None
+        };
+    Ok(kernel.map(DirectConv::new))
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    /// Deterministic values in [-0.5, 0.5).
+    pub fn pseudo_random(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    /// Every output within float rounding of a sum of `terms` products of values in [-0.5, 0.5).
+    pub fn assert_close(got: &[f32], expected: &[f32], terms: usize, what: &str) {
+        let tolerance = 1e-6 * terms as f32;
+        for (i, (a, b)) in got.iter().zip(expected).enumerate() {
+            assert!(
+                (a - b).abs() <= tolerance,
+                "{what}: output {i}: {a} against {b}"
+            );
+        }
+    }
+}

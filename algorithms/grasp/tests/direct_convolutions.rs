@@ -1,0 +1,109 @@
+//! The direct convolution kernels (`dynamo_grasp::direct_conv`) in the shipped models' plans:
+//! which convolutions they take, and that the maps are tract's own plan's within float
+//! rounding, on a crop-like tensor (a tilted surface with bumps, a box-shaped mask, colour).
+
+use dynamo_contract::{boxed_zeroed, AffordanceMaps, CropTensor, GRID, GRID_CELLS};
+use dynamo_grasp::direct_conv::cpu_supported;
+use dynamo_grasp::onnx::{LoadOptions, OnnxModel};
+use dynamo_grasp::scorer::builtin_model;
+use dynamo_rt_config::BuiltinModel;
+use std::path::Path;
+
+/// x, y, z in metres around a point 0.4 m away, the mask over a box, r g b in [0, 1].
+fn crop_like_tensor() -> Box<CropTensor> {
+    let mut t: Box<CropTensor> = boxed_zeroed();
+    for v in 0..GRID {
+        for u in 0..GRID {
+            let (x, y) = ((u as f32 - 128.0) * 0.0008, (v as f32 - 128.0) * 0.0008);
+            let bump = 0.004 * ((u as f32 * 0.11).sin() * (v as f32 * 0.07).cos());
+            let inside = (40..200).contains(&u) && (60..210).contains(&v);
+            let cell = v * GRID + u;
+            let z = 0.4 + 0.05 * x - 0.03 * y + if inside { bump - 0.02 } else { 0.0 };
+            let values = [
+                x,
+                y,
+                z,
+                inside as u8 as f32,
+                u as f32 / 255.0,
+                v as f32 / 255.0,
+                0.5,
+            ];
+            for (channel, value) in values.into_iter().enumerate() {
+                t.data[channel * GRID_CELLS + cell] = value;
+            }
+        }
+    }
+    t.colour = 1;
+    t
+}
+
+fn load(which: BuiltinModel, direct: bool) -> OnnxModel {
+    let (bytes, name) = builtin_model(which);
+    let options = LoadOptions {
+        threads: 1,
+        direct_convolutions: direct,
+    };
+    OnnxModel::from_bytes_with(bytes, Path::new(name), &options).expect("model loads")
+}
+
+#[test]
+fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
+    let t = crop_like_tensor();
+    let (mut ours, mut theirs) = (
+        boxed_zeroed::<AffordanceMaps>(),
+        boxed_zeroed::<AffordanceMaps>(),
+    );
+    for which in [
+        BuiltinModel::DynamoGrasp,
+        BuiltinModel::DynamoGraspMsr,
+        BuiltinModel::DynamoGraspNoPenalty,
+        BuiltinModel::DynamoGraspRgb,
+        BuiltinModel::GraspOpt,
+    ] {
+        let (mut direct, mut plain) = (load(which, true), load(which, false));
+        assert!(plain.direct_convolutions().replaced.is_empty());
+        let replaced = &direct.direct_convolutions().replaced;
+        println!("{which:?}: {replaced:?}");
+        if !cpu_supported() {
+            assert!(replaced.is_empty(), "no AVX2: nothing may be replaced");
+            continue;
+        }
+        if matches!(
+            which,
+            BuiltinModel::DynamoGrasp
+                | BuiltinModel::DynamoGraspMsr
+                | BuiltinModel::DynamoGraspNoPenalty
+        ) {
+            // Table 3.4's architecture: the stem, two downsamplings, four 3x3 convolutions.
+            let count = |kind: &str| replaced.iter().filter(|(_, k)| k == kind).count();
+            assert_eq!(
+                (count("DirectPatchify"), count("DirectConv3x3")),
+                (3, 4),
+                "{which:?}"
+            );
+            assert_eq!(direct.direct_convolutions().relu_folded, 7, "{which:?}");
+        }
+        direct.run(&t, &mut ours).expect("runs");
+        plain.run(&t, &mut theirs).expect("runs");
+        let n = ours.map_count as usize * GRID_CELLS;
+        assert_eq!(ours.map_count, theirs.map_count);
+        let worst = ours.maps[..n]
+            .iter()
+            .zip(&theirs.maps[..n])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        println!("{which:?}: largest difference to tract's plan {worst:e}");
+        assert!(
+            worst <= 1e-4,
+            "{which:?}: maps differ from tract's by {worst}"
+        );
+        // Not trivially equal: the maps carry signal.
+        let spread = ours.maps[..GRID_CELLS]
+            .iter()
+            .fold(0.0f32, |m, v| m.max(*v))
+            - ours.maps[..GRID_CELLS]
+                .iter()
+                .fold(1.0f32, |m, v| m.min(*v));
+        assert!(spread > 1e-3, "{which:?}: flat affordance map");
+    }
+}
