@@ -2,6 +2,10 @@
 //! multithreaded matmul, and (when the Python package is installed) the same files under
 //! onnxruntime, all in one run so the ratios compare like with like.
 //!
+//! tract runs the plan the pipeline would (`infer.direct_convolutions`: dynamo's direct kernels
+//! for the convolutions they take); at 1 thread tract's own plan of the same file takes its
+//! turn in the same rounds, so the kernels' gain is measured in the run too.
+//!
 //! Input: a real crop tensor of a synthetic scene (the values do not change tract's work, but
 //! keep the comparison honest). onnxruntime runs in a child Python process
 //! (`tools/train/ort_bench.py`) on the same machine, taking turns with tract in
@@ -12,7 +16,7 @@ use crate::time_n;
 use dynamo_grasp::crop::crop;
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::crop::ImageView;
-use dynamo_grasp::onnx::OnnxModel;
+use dynamo_grasp::onnx::{LoadOptions, OnnxModel};
 use dynamo_pipeline::frames::{boxed_zeroed, AffordanceMaps, CropTensor};
 use dynamo_pipeline::latency::LatencyHistogram;
 use dynamo_rt_config::Config;
@@ -145,10 +149,31 @@ pub fn infer_bench(
             if t > 1 { "s" } else { "" }
         )
     };
+    let mut own_convolutions = Vec::new();
     for m in models {
         for t_n in [1, th] {
-            let mut model =
-                OnnxModel::from_bytes(&m.bytes, &m.path, t_n).map_err(|e| e.to_string())?;
+            let options = LoadOptions {
+                threads: t_n,
+                ..LoadOptions::of(&cfg.infer)
+            };
+            let mut model = OnnxModel::from_bytes_with(&m.bytes, &m.path, &options)
+                .map_err(|e| e.to_string())?;
+            // At 1 thread, where dynamo's direct kernels took convolutions, tract's own plan
+            // of the same file takes its turn in the same rounds.
+            let mut plain = if t_n == 1 && !model.direct_convolutions().replaced.is_empty() {
+                let options = LoadOptions {
+                    direct_convolutions: false,
+                    ..options.clone()
+                };
+                Some(
+                    OnnxModel::from_bytes_with(&m.bytes, &m.path, &options)
+                        .map_err(|e| e.to_string())?,
+                )
+            } else {
+                None
+            };
+            let mut plain_h = LatencyHistogram::fine();
+            let mut plain_ratios = Vec::new();
             let mut tract = LatencyHistogram::fine();
             let mut ort_samples = Vec::new();
             let mut round_ratios = Vec::new();
@@ -158,6 +183,13 @@ pub fn infer_bench(
                     model.run(&t, &mut out).expect("bench model runs");
                 });
                 tract.merge(&h);
+                if let Some(plain) = plain.as_mut() {
+                    let p = time_n(per_round, warmup, || {
+                        plain.run(&t, &mut out).expect("bench model runs");
+                    });
+                    plain_ratios.push(p.summary().p50_us / h.summary().p50_us);
+                    plain_h.merge(&p);
+                }
                 let (Some(py), None) = (python, &ort_note) else {
                     continue;
                 };
@@ -176,6 +208,19 @@ pub fn infer_bench(
                 name: label("tract", m, t_n),
                 latency: s,
             });
+            if plain.is_some() {
+                timings.push(Timing {
+                    name: format!("tract {} (1 thread, own convs)", m.name),
+                    latency: plain_h.summary(),
+                });
+                own_convolutions.push((
+                    format!(
+                        "{}: tract's own convolutions / direct kernels p50 at 1 thread, median of {INTERLEAVED_ROUNDS} interleaved rounds",
+                        m.name
+                    ),
+                    median(&mut plain_ratios),
+                ));
+            }
             if !ort_samples.is_empty() && ort_note.is_none() {
                 ort_timings.push(Timing {
                     name: label("onnxruntime", m, t_n),
@@ -186,6 +231,7 @@ pub fn infer_bench(
         }
     }
     timings.extend(ort_timings);
+    ratios.extend(own_convolutions);
     for m in models {
         let n = &m.name;
         if let (Some(a), Some(b)) = (
@@ -242,7 +288,12 @@ pub fn infer_profile(
     top: usize,
 ) -> Result<(Vec<ProfileRow>, Vec<ProfileRow>), String> {
     let t = crop_tensor(cfg);
-    let mut m = OnnxModel::from_bytes(&model.bytes, &model.path, 1).map_err(|e| e.to_string())?;
+    let options = LoadOptions {
+        threads: 1,
+        ..LoadOptions::of(&cfg.infer)
+    };
+    let mut m = OnnxModel::from_bytes_with(&model.bytes, &model.path, &options)
+        .map_err(|e| e.to_string())?;
     let nodes = m.profile(&t, runs)?;
     let total: f64 = nodes.iter().map(|n| n.p50_us).sum::<f64>().max(1e-9);
     let mut by_op: std::collections::BTreeMap<String, (usize, f64)> = Default::default();
