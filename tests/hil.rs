@@ -159,11 +159,52 @@ fn doctor_reports_and_fails_on_what_is_missing() {
         "shared memory mapped up front",
         "CPUs",
         "CPU isolation",
+        "inference convolutions",
         "/dev/shm",
     ] {
         assert!(
             whats.iter().any(|x| x.contains(w)),
             "no {w} check: {whats:?}"
+        );
+    }
+}
+
+/// The convolution check follows the CPU and `infer.direct_convolutions`: off is a warning
+/// naming tract's plan wherever the kernels could run.
+#[test]
+fn doctor_says_which_convolutions_inference_runs() {
+    let cpu = dynamo_grasp::direct_conv::cpu_supported();
+    for direct in [true, false] {
+        let out = dynamo()
+            .args(["doctor", "--json", "--set"])
+            .arg(format!("infer.direct_convolutions={direct}"))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let check = v
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| {
+                c["what"]
+                    .as_str()
+                    .unwrap()
+                    .contains("inference convolutions")
+            })
+            .expect("the check is there")
+            .clone();
+        let found = check["found"].as_str().unwrap();
+        let runs_direct = cpu && direct;
+        assert_eq!(found.ends_with("direct kernels"), runs_direct, "{check}");
+        assert_eq!(
+            check["status"],
+            if runs_direct { "ok" } else { "warn" },
+            "{check}"
         );
     }
 }

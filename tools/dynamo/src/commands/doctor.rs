@@ -118,6 +118,25 @@ fn idle_states_check(cfg: &dynamo_rt_config::Config, needs_rt: bool) -> Check {
     }
 }
 
+/// Whether the learned models' convolutions run by dynamo's direct kernels here
+/// (`infer.direct_convolutions`, docs/performance.md, "Direct convolutions"): they need x86-64
+/// with AVX2 and FMA; elsewhere tract's own plan runs, slower.
+fn convolution_kernels_check(cfg: &dynamo_rt_config::Config) -> Check {
+    let cpu = dynamo_grasp::direct_conv::cpu_supported();
+    let asked = cfg.infer.direct_convolutions;
+    Check {
+        what: "inference convolutions (infer.direct_convolutions)".into(),
+        found: format!(
+            "CPU {}; direct_convolutions = {asked}: {}",
+            if cpu { "has AVX2 and FMA" } else { "lacks AVX2 or FMA (or is not x86-64)" },
+            if cpu && asked { "direct kernels" } else { "tract's im2col and matmul" }
+        ),
+        status: if cpu && asked { "ok" } else { "warn" },
+        hint: "on x86-64 with AVX2 and FMA, infer.direct_convolutions = true (the default) runs                the models' convolutions 1.35-1.45x faster than tract's plan"
+            .into(),
+    }
+}
+
 /// `dynamo doctor`: each check of the machine against the configuration, and the exit code.
 pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config)?;
@@ -260,6 +279,7 @@ pub fn doctor(a: DoctorArgs) -> Result<ExitCode> {
                 .into(),
     });
     checks.push(idle_states_check(&cfg, needs_rt));
+    checks.push(convolution_kernels_check(&cfg));
     let need = shm_needed(&cfg);
     // SAFETY: statvfs writes into the struct we own; the path is a valid C string.
     let (shm_free, shm_total) = unsafe {
