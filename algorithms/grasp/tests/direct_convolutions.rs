@@ -74,12 +74,17 @@ fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
                 | BuiltinModel::DynamoGraspMsr
                 | BuiltinModel::DynamoGraspNoPenalty
         ) {
-            // Table 3.4's architecture: the stem, two downsamplings, four 3x3 convolutions.
+            // Table 3.4's architecture: the stem, two downsamplings and the 1x1 head (patch
+            // kernels), four 3x3 convolutions; ReLU after all but the head.
             let count = |kind: &str| replaced.iter().filter(|(_, k)| k == kind).count();
             assert_eq!(
                 (count("DirectPatchify"), count("DirectConv3x3")),
-                (3, 4),
+                (4, 4),
                 "{which:?}"
+            );
+            assert!(
+                replaced.iter().any(|(n, _)| n.starts_with("/head/")),
+                "{replaced:?}"
             );
             assert_eq!(direct.direct_convolutions().relu_folded, 7, "{which:?}");
         }

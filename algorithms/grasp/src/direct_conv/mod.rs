@@ -29,6 +29,7 @@ use patchify::{PatchGeometry, Patchify};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec};
+use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
 /// Output pixels per segment or panel: two 8-lane registers.
@@ -222,8 +223,10 @@ pub struct Substitution {
     pub relu_folded: usize,
 }
 
-/// Replace every `Conv` node of a decluttered model that a direct kernel takes (module docs);
-/// a model with none, or a CPU without AVX2 and FMA, is left as it is.
+/// Replace every `Conv` node of a decluttered model that a direct kernel takes (module docs),
+/// and every 1x1 convolution tract has already turned into an `EinSum` (`NIHW,OI->NOHW`, its
+/// bias `Add` folded in too); a model with none, or a CPU without AVX2 and FMA, is left as it
+/// is.
 pub fn substitute_direct_convolutions(model: &mut TypedModel) -> TractResult<Substitution> {
     let mut done = Substitution::default();
     if !cpu_supported() {
@@ -231,53 +234,127 @@ pub fn substitute_direct_convolutions(model: &mut TypedModel) -> TractResult<Sub
     }
     for id in model.eval_order()? {
         let node = model.node(id);
-        let Some(conv) = node.op_as::<Conv>() else {
-            continue;
+        // The op, and the last node of the chain it replaces (the convolution or its bias).
+        let found = if let Some(conv) = node.op_as::<Conv>() {
+            direct_op_for(model, node, conv)?.map(|op| (op, id))
+        } else if let Some(einsum) = node.op_as::<EinSum>() {
+            direct_op_for_einsum(model, node, einsum)?
+        } else {
+            None
         };
-        let Some(mut op) = direct_op_for(model, node, conv)? else {
+        let Some((mut op, last)) = found else {
             continue;
         };
         let name = node.name.clone();
-        let relu = relu_reading(model, id)?;
+        let relu = relu_reading(model, last)?;
         op.set_relu(relu.is_some());
         let kind = op.name().to_string();
         let mut patch = TypedModelPatch::new(format!("direct convolution {name}"));
         let x = patch.tap_model(model, node.inputs[0])?;
         let wire = patch.wire_node(format!("{name}.direct"), op, &[x])?[0];
-        if let Some(relu) = relu {
-            patch.shunt_outside(model, OutletId::new(relu, 0), wire)?;
-            patch.obliterate(relu)?;
-            done.relu_folded += 1;
-        } else {
-            patch.shunt_outside(model, OutletId::new(id, 0), wire)?;
+        let end = relu.unwrap_or(last);
+        patch.shunt_outside(model, OutletId::new(end, 0), wire)?;
+        for absorbed in [Some(id), (last != id).then_some(last), relu]
+            .into_iter()
+            .flatten()
+        {
+            patch.obliterate(absorbed)?;
         }
-        patch.obliterate(id)?;
+        done.relu_folded += relu.is_some() as usize;
         patch.apply(model)?;
         done.replaced.push((name, kind));
     }
     Ok(done)
 }
 
-/// The node computing `max(conv, 0)` when it is the only reader of node `id`'s output.
-fn relu_reading(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
+/// Node `id`'s only reader when it is the binary op `op` with a constant as its other input,
+/// and that constant; the reader's output has node `id`'s shape (no broadcast beyond it).
+fn sole_reader_with_const(
+    model: &TypedModel,
+    id: usize,
+    op: &str,
+) -> TractResult<Option<(usize, Arc<Tensor>)>> {
     let readers = &model.node(id).outputs[0].successors;
     if readers.len() != 1 || model.output_outlets()?.contains(&OutletId::new(id, 0)) {
         return Ok(None);
     }
     let reader = model.node(readers[0].node);
-    if reader.op.name() != "Max" || reader.inputs.len() != 2 || reader.outputs.len() != 1 {
+    if reader.op.name() != op || reader.inputs.len() != 2 || reader.outputs.len() != 1 {
         return Ok(None);
     }
     let other = reader.inputs[1 - readers[0].slot];
-    let Some(bound) = model.outlet_fact(other)?.konst.clone() else {
+    let Some(konst) = model.outlet_fact(other)?.konst.clone() else {
         return Ok(None);
     };
-    let zero = bound.datum_type() == f32::datum_type()
-        && bound.len() == 1
-        && bound.try_as_plain_ram()?.as_slice::<f32>()?[0] == 0.0;
     let same_shape = model.outlet_fact(OutletId::new(reader.id, 0))?.shape
         == model.outlet_fact(OutletId::new(id, 0))?.shape;
-    Ok((zero && same_shape).then_some(reader.id))
+    Ok((same_shape && konst.datum_type() == f32::datum_type()).then_some((reader.id, konst)))
+}
+
+/// The node computing `max(x, 0)` when it is the only reader of node `id`'s output.
+fn relu_reading(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
+    let Some((reader, bound)) = sole_reader_with_const(model, id, "Max")? else {
+        return Ok(None);
+    };
+    let zero = bound.len() == 1 && bound.try_as_plain_ram()?.as_slice::<f32>()?[0] == 0.0;
+    Ok(zero.then_some(reader))
+}
+
+/// The patch kernel (f = 1) for an `EinSum` `NIHW,OI->NOHW` with constant `OI` weights (a 1x1
+/// convolution as tract's simplification leaves it), with the `Add` of a `[1, O, 1, 1]`
+/// constant after it as its bias; and the last node it replaces.
+fn direct_op_for_einsum(
+    model: &TypedModel,
+    node: &TypedNode,
+    einsum: &EinSum,
+) -> TractResult<Option<(DirectConv, usize)>> {
+    let (inputs, outputs) = einsum.axes.to_strs();
+    let letters = |s: &str| s.chars().collect::<Vec<char>>();
+    let (Some(a), Some(b), Some(c)) = (inputs.first(), inputs.get(1), outputs.first()) else {
+        return Ok(None);
+    };
+    let (a, b, c) = (letters(a), letters(b), letters(c));
+    let pattern = inputs.len() == 2
+        && outputs.len() == 1
+        && a.len() == 4
+        && b.len() == 2
+        && c == [a[0], b[0], a[2], a[3]]
+        && b[1] == a[1]
+        && !a.contains(&b[0]);
+    if !pattern || einsum.q_params.is_some() || node.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let x = model.outlet_fact(node.inputs[0])?;
+    let Some(&[1, c_in, h_in, w_in]) = x.shape.as_concrete() else {
+        return Ok(None);
+    };
+    let Some(weights) = model.outlet_fact(node.inputs[1])?.konst.clone() else {
+        return Ok(None);
+    };
+    if x.datum_type != f32::datum_type()
+        || weights.datum_type() != f32::datum_type()
+        || weights.rank() != 2
+        || weights.shape()[1] != c_in
+    {
+        return Ok(None);
+    }
+    let c_out = weights.shape()[0];
+    let (last, bias) = match sole_reader_with_const(model, node.id, "Add")? {
+        Some((add, b)) if b.shape() == [1, c_out, 1, 1] => {
+            (add, b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec())
+        }
+        _ => (node.id, vec![0.0; c_out]),
+    };
+    let g = PatchGeometry {
+        c_in,
+        c_out,
+        h_in,
+        w_in,
+        factor: 1,
+    };
+    let weights = weights.try_as_plain_ram()?;
+    Ok(Patchify::new(g, weights.as_slice::<f32>()?, &bias, false)
+        .map(|k| (DirectConv::new(DirectKernel::Patchify(k)), last)))
 }
 
 /// The direct op for one `Conv` node, or `None` where neither kernel takes it.

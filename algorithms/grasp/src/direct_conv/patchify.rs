@@ -160,9 +160,14 @@ fn gather_panel(input: &[f32], g: &PatchGeometry, panel: usize, buffer: &mut [f3
 }
 
 /// `rows[j * 16 + lane + t] = src[t f + j]` for `j < f` and `t < src.len() / f`: the
-/// de-interleave of `f` patch columns, by AVX2 shuffles for f = 2 and 4 in steps of 8 pixels.
+/// de-interleave of `f` patch columns: a copy for f = 1, AVX2 shuffles for f = 2 and 4 in
+/// steps of 8 pixels.
 fn deal(src: &[f32], f: usize, rows: &mut [f32], lane: usize) {
     let len = src.len() / f;
+    if f == 1 {
+        rows[lane..lane + len].copy_from_slice(src);
+        return;
+    }
     let mut t = 0;
     #[cfg(target_arch = "x86_64")]
     if f == 2 || f == 4 {
