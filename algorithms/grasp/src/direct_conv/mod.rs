@@ -9,14 +9,17 @@
 //! consecutive input pixels as 16 consecutive outputs ([`conv3x3`]), and a convolution whose
 //! kernel equals its stride is one matrix product over non-overlapping patches
 //! ([`patchify`]). Both broadcast one weight per output channel into 12 accumulators, which
-//! keeps both FMA pipes of a Zen 3 or Skylake core busy. tract has no such lowering for x86
+//! keeps both FMA pipes of a Zen 3 or Skylake core busy (the 3x3 kernel at 45 G MAC/s, 88 % of
+//! the measured FMA peak of the Zen 3 VM). tract has no such lowering for x86
 //! (its direct spatial convolution is for rows of 128 pixels and more), and its op API lets a
 //! model carry one, so it lives here; the report for tract upstream is in docs/performance.md.
 //!
 //! [`substitute_direct_convolutions`] runs at model load on the decluttered model: every `Conv`
 //! node one of the two kernels takes (f32, NCHW, batch 1, one group, constant weights, the
 //! shapes each kernel's `supported` names) becomes a [`DirectConv`] node, with the `Max(x, 0)`
-//! that ONNX's Relu becomes folded into it when it is the convolution's only reader. The rest of
+//! that ONNX's Relu becomes folded into it when it is the convolution's only reader; so does
+//! every 1x1 convolution that tract's simplification already turned into an `EinSum`
+//! (`NIHW,OI->NOHW`, with its bias `Add`), as a patch convolution of f = 1. The rest of
 //! the plan, and every convolution neither kernel takes, stay tract's. Sums run in another
 //! order than tract's, so outputs differ from tract's plan by float rounding (the tests bound it
 //! against each kernel's definition and against tract on the shipped model).
