@@ -175,17 +175,12 @@ fn doctor_reports_and_fails_on_what_is_missing() {
 fn doctor_says_which_convolutions_inference_runs() {
     let cpu = dynamo_grasp::direct_conv::cpu_supported();
     for direct in [true, false] {
-        let out = dynamo()
-            .args(["doctor", "--json", "--set"])
-            .arg(format!("infer.direct_convolutions={direct}"))
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let v = run_json(&[
+            "doctor".into(),
+            "--json".into(),
+            "--set".into(),
+            format!("infer.direct_convolutions={direct}"),
+        ]);
         let check = v
             .as_array()
             .unwrap()
