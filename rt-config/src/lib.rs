@@ -543,9 +543,14 @@ pub struct InferConfig {
     /// The model compiled into the binary that `scorer = "model"` runs when `model_path` is
     /// empty: the shipped model or one of the thesis' ablations (models/README.md).
     pub builtin_model: BuiltinModel,
-    /// Threads for tract's matrix multiplications (1 = single-threaded, the default: on the
-    /// shipped model a second thread does not pay; see `dynamo bench infer`).
+    /// Threads one inference runs on (1 = the stage's thread alone, the default): with more,
+    /// the direct kernels split each convolution between the stage's thread and `threads - 1`
+    /// helper threads, and tract's matrix multiplications use a pool of this many (see
+    /// `dynamo bench infer` and docs/performance.md).
     pub threads: usize,
+    /// How long those helpers spin for the next convolution before they park, microseconds
+    /// (longer than the gaps inside one inference, far shorter than a frame period).
+    pub helper_spin_us: u64,
     /// Run the models' stride-1 3x3 convolutions and those whose kernel equals their stride by
     /// dynamo's direct AVX2 kernels (on x86-64 CPUs with AVX2 and FMA; elsewhere tract's own)
     /// instead of tract's im2col and matmul: 1.3-1.4x faster inference on the shipped model
@@ -570,6 +575,7 @@ impl Default for InferConfig {
             model_path: String::new(),
             builtin_model: BuiltinModel::DynamoGrasp,
             threads: 1,
+            helper_spin_us: 200,
             direct_convolutions: true,
             rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,
@@ -1053,6 +1059,13 @@ impl Config {
         }
         if i.threads == 0 || i.threads > 64 {
             return Err(invalid("infer.threads", i.threads, "must be in 1..=64"));
+        }
+        if i.helper_spin_us > 100_000 {
+            return Err(invalid(
+                "infer.helper_spin_us",
+                i.helper_spin_us,
+                "must be at most 100000 (0.1 s)",
+            ));
         }
         let k = &self.cluster;
         if !(k.threshold > 0.0 && k.threshold <= 1.0) {

@@ -15,6 +15,7 @@
 //! loaned affordance sample. tract allocates inside a run (its intermediate tensors); the
 //! stage's `allocs/f` column reports how many.
 
+use crate::direct_conv::team::{with_team, Team};
 use crate::direct_conv::Substitution;
 use dynamo_contract::{
     AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS, MAX_MAPS, TENSOR_CHANNELS,
@@ -37,13 +38,21 @@ pub struct OnnxModel {
     executor: Executor,
     /// The convolutions run by dynamo's direct kernels ([`crate::direct_conv`]).
     direct: Substitution,
+    /// The helpers those kernels split each convolution with (`threads` > 1 and some
+    /// convolution substituted).
+    team: Option<Team>,
 }
 
 /// How a model is prepared at load.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LoadOptions {
-    /// Threads for tract's matmuls (1 = single-threaded).
+    /// Threads one inference runs on (1 = the caller alone): the direct kernels split each
+    /// convolution between the caller and `threads - 1` helpers, and tract's matmuls use a
+    /// pool of this many.
     pub threads: usize,
+    /// How long the direct kernels' helpers spin for the next convolution before they park,
+    /// microseconds.
+    pub helper_spin_us: u64,
     /// Run the convolutions [`crate::direct_conv`] takes by its AVX2 kernels (where the CPU
     /// has AVX2 and FMA) instead of tract's im2col and matmul.
     pub direct_convolutions: bool,
@@ -54,6 +63,7 @@ impl LoadOptions {
     pub fn of(cfg: &dynamo_rt_config::InferConfig) -> Self {
         Self {
             threads: cfg.threads,
+            helper_spin_us: cfg.helper_spin_us,
             direct_convolutions: cfg.direct_convolutions,
         }
     }
@@ -63,10 +73,15 @@ impl Default for LoadOptions {
     fn default() -> Self {
         Self {
             threads: 1,
+            helper_spin_us: DEFAULT_HELPER_SPIN_US,
             direct_convolutions: true,
         }
     }
 }
+
+/// [`LoadOptions::helper_spin_us`] by default: longer than the gaps between one inference's
+/// convolutions, far shorter than a frame period.
+pub const DEFAULT_HELPER_SPIN_US: u64 = 200;
 
 /// How many threads tract's matrix multiplications may use (tract-linalg's multithread-mm;
 /// it only splits large products, so convolutions lowered to big matmuls gain most).
@@ -110,7 +125,7 @@ impl OnnxModel {
         Self::load_with_threads(path, 1)
     }
 
-    /// [`OnnxModel::load`] with `threads` for tract's matmuls.
+    /// [`OnnxModel::load`] on `threads` threads ([`LoadOptions::threads`]).
     pub fn load_with_threads(path: &Path, threads: usize) -> Result<Self, ModelError> {
         let options = LoadOptions {
             threads,
@@ -242,6 +257,15 @@ impl OnnxModel {
             .into_runnable()
             .map_err(|e| startup(path, format!("cannot be planned: {e}")))?;
         let state = plan.spawn().map_err(|e| startup(path, e))?;
+        let team = if options.threads > 1 && !direct.replaced.is_empty() {
+            Some(
+                Team::new(options.threads, options.helper_spin_us, "dynamo-conv").map_err(|e| {
+                    startup(path, format!("cannot start the kernels' helpers: {e}"))
+                })?,
+            )
+        } else {
+            None
+        };
         let mut m = Self {
             state,
             maps,
@@ -250,11 +274,12 @@ impl OnnxModel {
             output_name,
             executor: executor_for(options.threads),
             direct,
+            team,
         };
         for _ in 0..2 {
             let input = Tensor::zero::<f32>(&want_in).map_err(|e| startup(path, e))?;
-            let (state, exec) = (&mut m.state, m.executor.clone());
-            let out = multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
+            let out = m
+                .run_plan(input)
                 .map_err(|e| startup(path, format!("warm-up run failed: {e}")))?;
             let view = out[0]
                 .to_plain_array_view::<f32>()
@@ -293,8 +318,32 @@ impl OnnxModel {
         (&self.input_name, &self.output_name)
     }
 
+    /// Threads one inference runs on (the caller's and the direct kernels' helpers).
+    pub fn threads(&self) -> usize {
+        self.team.as_ref().map_or(1, Team::threads)
+    }
+
+    /// One run of the plan on `input`, with this model's executor and helpers.
+    fn run_plan(&mut self, input: Tensor) -> TractResult<TVec<TValue>> {
+        if let Some(team) = &self.team {
+            team.wake();
+        }
+        let (state, exec, team) = (&mut self.state, self.executor.clone(), self.team.as_ref());
+        let result = with_team(team, || {
+            multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
+        });
+        if let Some(team) = team {
+            team.rest();
+        }
+        result
+    }
+
     /// Run on one tensor; write the maps into the loaned sample.
     pub fn run(&mut self, t: &CropTensor, out: &mut AffordanceMaps) -> Result<(), RejectReason> {
+        if let Some(team) = &self.team {
+            // Ahead of the input copy, so that the helpers' wake-up overlaps it.
+            team.wake();
+        }
         if self.channels == TENSOR_CHANNELS_RGB && t.colour != 1 {
             return Err(RejectReason::NoColour);
         }
@@ -302,8 +351,8 @@ impl OnnxModel {
         let c = self.channels;
         let input = Tensor::from_shape::<f32>(&[1, c, GRID, GRID], &t.data[..c * GRID_CELLS])
             .map_err(|_| RejectReason::InferenceFailed)?;
-        let (state, exec) = (&mut self.state, self.executor.clone());
-        let result = multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
+        let result = self
+            .run_plan(input)
             .map_err(|_| RejectReason::InferenceFailed)?;
         let maps = self.maps.min(MAX_MAPS);
         let view = result[0]
@@ -343,22 +392,28 @@ impl OnnxModel {
         let mut order = Vec::with_capacity(nodes);
         let mut names = vec![(String::new(), String::new()); nodes];
         for run in 0..runs.max(1) {
-            let (state, exec) = (&mut self.state, self.executor.clone());
+            let (state, exec, team) = (&mut self.state, self.executor.clone(), self.team.as_ref());
             let mut times = vec![0u64; nodes];
-            multithread_tract_scope(exec, || {
-                state.run_plan_with_eval(
-                    tvec!(input.clone().into_tvalue()),
-                    |ctx, op_state, node, inputs| {
-                        let t0 = std::time::Instant::now();
-                        let out = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
-                        times[node.id] += t0.elapsed().as_nanos() as u64;
-                        if run == 0 {
-                            order.push(node.id);
-                            names[node.id] = (node.name.clone(), node.op().name().to_string());
-                        }
-                        out
-                    },
-                )
+            if let Some(team) = team {
+                team.wake();
+            }
+            with_team(team, || {
+                multithread_tract_scope(exec, || {
+                    state.run_plan_with_eval(
+                        tvec!(input.clone().into_tvalue()),
+                        |ctx, op_state, node, inputs| {
+                            let t0 = std::time::Instant::now();
+                            let out =
+                                tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                            times[node.id] += t0.elapsed().as_nanos() as u64;
+                            if run == 0 {
+                                order.push(node.id);
+                                names[node.id] = (node.name.clone(), node.op().name().to_string());
+                            }
+                            out
+                        },
+                    )
+                })
             })
             .map_err(|e| e.to_string())?;
             for (n, ns) in times.into_iter().enumerate() {

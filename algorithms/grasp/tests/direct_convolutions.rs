@@ -42,6 +42,7 @@ fn load(which: BuiltinModel, direct: bool) -> OnnxModel {
     let options = LoadOptions {
         threads: 1,
         direct_convolutions: direct,
+        ..LoadOptions::default()
     };
     OnnxModel::from_bytes_with(bytes, Path::new(name), &options).expect("model loads")
 }
@@ -110,5 +111,47 @@ fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
                 .iter()
                 .fold(1.0f32, |m, v| m.min(*v));
         assert!(spread > 1e-3, "{which:?}: flat affordance map");
+    }
+}
+
+#[test]
+fn two_threads_give_one_threads_maps_bit_for_bit() {
+    // The team splits each convolution into tasks; every output is computed by the same code
+    // whichever thread takes it, so the maps may not differ at all.
+    let t = crop_like_tensor();
+    let (mut one, mut two) = (
+        boxed_zeroed::<AffordanceMaps>(),
+        boxed_zeroed::<AffordanceMaps>(),
+    );
+    for which in [
+        BuiltinModel::DynamoGrasp,
+        BuiltinModel::DynamoGraspRgb,
+        BuiltinModel::GraspOpt,
+    ] {
+        let (bytes, name) = builtin_model(which);
+        let load_on = |threads| {
+            let options = LoadOptions {
+                threads,
+                ..LoadOptions::default()
+            };
+            OnnxModel::from_bytes_with(bytes, Path::new(name), &options).expect("model loads")
+        };
+        let (mut single, mut pair) = (load_on(1), load_on(2));
+        assert_eq!(single.threads(), 1);
+        let expected_threads = if cpu_supported() { 2 } else { 1 };
+        assert_eq!(pair.threads(), expected_threads, "{which:?}");
+        single.run(&t, &mut one).expect("runs");
+        // Several runs: the helper parks between them and must be woken each time.
+        for _ in 0..5 {
+            pair.run(&t, &mut two).expect("runs");
+            let n = one.map_count as usize * GRID_CELLS;
+            assert!(
+                one.maps[..n]
+                    .iter()
+                    .zip(&two.maps[..n])
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{which:?}: maps on two threads differ"
+            );
+        }
     }
 }

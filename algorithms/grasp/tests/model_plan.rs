@@ -22,6 +22,7 @@ fn table_3_4_models_plan_no_block_transposes_in_the_encoder() {
         let options = LoadOptions {
             threads: 1,
             direct_convolutions: false,
+            ..LoadOptions::default()
         };
         let mut model =
             OnnxModel::from_bytes_with(bytes, Path::new(name), &options).expect("model loads");

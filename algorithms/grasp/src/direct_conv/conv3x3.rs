@@ -10,7 +10,11 @@
 //!    (packed `[block][input channel][tap][channel in block]`, adjacent for one tap) stream
 //!    from L2.
 //! 3. ReLU, where the model follows the convolution with one, is applied before the store.
+//!
+//! Both steps are split over this thread's [`super::team`]: the copy by input channel, the
+//! convolution by output row.
 
+use super::team::{parallel_for, SharedOut};
 use super::{block_rows, SEGMENT_PX};
 
 /// The shape of one 3x3 convolution: NCHW, batch 1, stride 1.
@@ -128,27 +132,37 @@ impl Conv3x3 {
         assert_eq!(out.len(), g.c_out * g.h_out() * g.w_out(), "output length");
         assert!(super::cpu_supported(), "the CPU lacks AVX2 or FMA");
         pad_input(input, g, scratch);
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked above and
-        // `new` admitted only whole 16-pixel output rows, which is all the kernel assumes.
-        unsafe {
-            let (w, b, relu) = (&self.packed[..], &self.bias[..], self.relu);
-            match self.rows {
-                6 => kernel::<6>(scratch, g, w, b, relu, out),
-                4 => kernel::<4>(scratch, g, w, b, relu, out),
-                2 => kernel::<2>(scratch, g, w, b, relu, out),
-                _ => kernel::<1>(scratch, g, w, b, relu, out),
+        let padded: &[f32] = scratch;
+        let output = SharedOut::new(out);
+        let (w, b, relu) = (&self.packed[..], &self.bias[..], self.relu);
+        parallel_for(g.h_out(), &|y| {
+            let rows = y..y + 1;
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked above and
+            // `new` admitted only whole 16-pixel output rows, which is all the kernel
+            // assumes; each task writes output row `y` of every channel and nothing else.
+            unsafe {
+                match self.rows {
+                    6 => kernel::<6>(padded, g, w, b, relu, output, rows),
+                    4 => kernel::<4>(padded, g, w, b, relu, output, rows),
+                    2 => kernel::<2>(padded, g, w, b, relu, output, rows),
+                    _ => kernel::<1>(padded, g, w, b, relu, output, rows),
+                }
             }
-        }
+        });
     }
 }
 
 /// Copy `input` (`[c_in][h_in][w_in]`) into `padded` (`[c_in][h_padded][w_padded]`) with
-/// zeros around it.
+/// zeros around it, one task per channel.
 fn pad_input(input: &[f32], g: &Conv3x3Geometry, padded: &mut [f32]) {
     let (hp, wp) = (g.h_padded(), g.w_padded());
-    for c in 0..g.c_in {
-        let plane = &mut padded[c * hp * wp..(c + 1) * hp * wp];
+    assert_eq!(padded.len(), g.c_in * hp * wp, "padded length");
+    let planes = SharedOut::new(padded);
+    parallel_for(g.c_in, &|c| {
+        // SAFETY: plane `c` lies inside `padded` (length asserted) and only this task writes it.
+        let plane =
+            unsafe { std::slice::from_raw_parts_mut(planes.ptr().add(c * hp * wp), hp * wp) };
         plane[..g.pad_top * wp].fill(0.0);
         plane[(g.pad_top + g.h_in) * wp..].fill(0.0);
         for y in 0..g.h_in {
@@ -158,14 +172,15 @@ fn pad_input(input: &[f32], g: &Conv3x3Geometry, padded: &mut [f32]) {
             let src = &input[(c * g.h_in + y) * g.w_in..(c * g.h_in + y + 1) * g.w_in];
             row[g.pad_left..g.pad_left + g.w_in].copy_from_slice(src);
         }
-    }
+    });
 }
 
-/// Step 2 of the module docs for blocks of `R` output channels.
+/// Step 2 of the module docs for output rows `rows`, in blocks of `R` output channels.
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA; the slices have the lengths [`Conv3x3::run`] checks and `w_out`
-/// is a multiple of 16.
+/// The CPU has AVX2 and FMA; the slices and `out` have the lengths [`Conv3x3::run`] checks,
+/// `w_out` is a multiple of 16 and `rows` lies within `h_out`; no other thread writes these
+/// rows of `out` meanwhile.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel<const R: usize>(
@@ -174,15 +189,16 @@ unsafe fn kernel<const R: usize>(
     packed: &[f32],
     bias: &[f32],
     relu: bool,
-    out: &mut [f32],
+    out: SharedOut,
+    rows: std::ops::Range<usize>,
 ) {
     use std::arch::x86_64::*;
     let (hp, wp, ho, wo, d) = (g.h_padded(), g.w_padded(), g.h_out(), g.w_out(), g.dilation);
     let input = padded.as_ptr();
-    let output = out.as_mut_ptr();
+    let output = out.ptr();
     let block_len = g.c_in * 9 * R;
     let zero = _mm256_setzero_ps();
-    for y in 0..ho {
+    for y in rows {
         for block in 0..g.c_out / R {
             let w_block = packed.as_ptr().add(block * block_len);
             for x0 in (0..wo).step_by(SEGMENT_PX) {
@@ -274,6 +290,16 @@ mod tests {
         let mut out = vec![f32::NAN; expected.len()];
         conv.run(&input, &mut scratch, &mut out);
         assert_close(&out, &expected, g.c_in * 9, &format!("{g:?}"));
+        // Split over a team of three: the same values, bit for bit.
+        let team = super::super::team::Team::new(3, 50, "test-conv3x3").unwrap();
+        let mut split = vec![f32::NAN; expected.len()];
+        super::super::team::with_team(Some(&team), || conv.run(&input, &mut scratch, &mut split));
+        assert!(
+            out.iter()
+                .zip(&split)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{g:?}"
+        );
     }
 
     fn square(

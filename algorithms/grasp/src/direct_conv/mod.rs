@@ -26,6 +26,7 @@
 
 pub mod conv3x3;
 pub mod patchify;
+pub mod team;
 
 use conv3x3::{Conv3x3, Conv3x3Geometry};
 use patchify::{PatchGeometry, Patchify};
@@ -103,14 +104,6 @@ impl DirectConv {
         }
     }
 
-    /// Floats of the kernel's scratch (the padded input or the patch panels).
-    fn scratch_len(&self) -> usize {
-        match &self.kernel {
-            DirectKernel::Conv3x3(k) => k.geometry.scratch_len(),
-            DirectKernel::Patchify(k) => k.geometry.scratch_len(),
-        }
-    }
-
     /// Whether ReLU is folded in.
     pub fn relu(&self) -> bool {
         match &self.kernel {
@@ -169,10 +162,14 @@ impl EvalOp for DirectConv {
         {
             let mut out_view = output.try_as_plain_ram_mut()?;
             let out = out_view.as_slice_mut::<f32>()?;
-            with_scratch(self.scratch_len(), |scratch| match &self.kernel {
-                DirectKernel::Conv3x3(k) => k.run(x, scratch, out),
-                DirectKernel::Patchify(k) => k.run(x, scratch, out),
-            });
+            match &self.kernel {
+                // The padded input is shared by the team's tasks; the patch tasks take their
+                // own panels' scratch on the thread that runs them.
+                DirectKernel::Conv3x3(k) => {
+                    with_scratch(k.geometry.scratch_len(), |scratch| k.run(x, scratch, out))
+                }
+                DirectKernel::Patchify(k) => k.run(x, out),
+            }
         }
         Ok(tvec!(output.into_tvalue()))
     }

@@ -10,8 +10,15 @@
 //!    and take, for every patch value `k`, two loads of panel row `k` and `R` weight broadcasts
 //!    (weights packed `[block][k][channel in block]`).
 //! 3. ReLU, where the model follows the convolution with one, is applied before the store.
+//!
+//! Panels are independent: they are split over this thread's [`super::team`] in tasks of
+//! [`PANELS_PER_TASK`], each thread gathering into its own scratch.
 
-use super::{block_rows, SEGMENT_PX};
+use super::team::{parallel_for, SharedOut};
+use super::{block_rows, with_scratch, SEGMENT_PX};
+
+/// Panels per task of the team (64 pixels: a few microseconds of work on the models' shapes).
+pub const PANELS_PER_TASK: usize = 4;
 
 /// The shape of one patch convolution: NCHW, batch 1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -110,30 +117,37 @@ impl Patchify {
         })
     }
 
-    /// Convolve `input` (`[c_in][h_in][w_in]`) into `out` (`[c_out][h_out][w_out]`) through
-    /// `scratch` ([`PatchGeometry::scratch_len`] floats, overwritten). Only call where
-    /// [`super::cpu_supported`].
-    pub fn run(&self, input: &[f32], scratch: &mut [f32], out: &mut [f32]) {
+    /// Convolve `input` (`[c_in][h_in][w_in]`) into `out` (`[c_out][h_out][w_out]`), each
+    /// thread gathering panels into its own scratch ([`PatchGeometry::scratch_len`] floats).
+    /// Only call where [`super::cpu_supported`].
+    pub fn run(&self, input: &[f32], out: &mut [f32]) {
         let g = &self.geometry;
         assert_eq!(input.len(), g.c_in * g.h_in * g.w_in, "input length");
-        assert_eq!(scratch.len(), g.scratch_len(), "scratch length");
         assert_eq!(out.len(), g.c_out * g.n(), "output length");
         assert!(super::cpu_supported(), "the CPU lacks AVX2 or FMA");
-        for panel in 0..g.n() / SEGMENT_PX {
-            gather_panel(input, g, panel, scratch);
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked above and
-            // `new` admitted only whole 16-pixel panels, which is all the kernel assumes.
-            unsafe {
-                let (w, b, relu) = (&self.packed[..], &self.bias[..], self.relu);
-                match self.rows {
-                    6 => kernel::<6>(scratch, g, panel, w, b, relu, out),
-                    4 => kernel::<4>(scratch, g, panel, w, b, relu, out),
-                    2 => kernel::<2>(scratch, g, panel, w, b, relu, out),
-                    _ => kernel::<1>(scratch, g, panel, w, b, relu, out),
+        let panels = g.n() / SEGMENT_PX;
+        let output = SharedOut::new(out);
+        let (w, b, relu) = (&self.packed[..], &self.bias[..], self.relu);
+        parallel_for(panels.div_ceil(PANELS_PER_TASK), &|task| {
+            let first = task * PANELS_PER_TASK;
+            with_scratch(g.scratch_len(), |scratch| {
+                for panel in first..(first + PANELS_PER_TASK).min(panels) {
+                    gather_panel(input, g, panel, scratch);
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked
+                    // above and `new` admitted only whole 16-pixel panels, which is all the
+                    // kernel assumes; each task writes only its own panels' pixels.
+                    unsafe {
+                        match self.rows {
+                            6 => kernel::<6>(scratch, g, panel, w, b, relu, output),
+                            4 => kernel::<4>(scratch, g, panel, w, b, relu, output),
+                            2 => kernel::<2>(scratch, g, panel, w, b, relu, output),
+                            _ => kernel::<1>(scratch, g, panel, w, b, relu, output),
+                        }
+                    }
                 }
-            }
-        }
+            })
+        });
     }
 }
 
@@ -242,8 +256,8 @@ unsafe fn deal4x8(src: *const f32, rows: &mut [f32], at: usize) {
 /// Step 2 for one panel, in blocks of `R` output channels.
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA; the slices have the lengths [`Patchify::run`] checks and the
-/// pixels are whole panels.
+/// The CPU has AVX2 and FMA; the slices and `out` have the lengths [`Patchify::run`] checks
+/// and the pixels are whole panels; no other thread writes this panel's pixels meanwhile.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel<const R: usize>(
@@ -253,11 +267,11 @@ unsafe fn kernel<const R: usize>(
     packed: &[f32],
     bias: &[f32],
     relu: bool,
-    out: &mut [f32],
+    out: SharedOut,
 ) {
     use std::arch::x86_64::*;
     let (k, n) = (g.k(), g.n());
-    let output = out.as_mut_ptr();
+    let output = out.ptr();
     let zero = _mm256_setzero_ps();
     let p = buffer.as_ptr();
     {
@@ -336,10 +350,19 @@ mod tests {
         if !super::super::cpu_supported() {
             return;
         }
-        let mut scratch = vec![f32::NAN; g.scratch_len()];
         let mut out = vec![f32::NAN; expected.len()];
-        conv.run(&input, &mut scratch, &mut out);
+        conv.run(&input, &mut out);
         assert_close(&out, &expected, g.k(), &format!("{g:?}"));
+        // Split over a team of three: the same values, bit for bit.
+        let team = super::super::team::Team::new(3, 50, "test-patchify").unwrap();
+        let mut split = vec![f32::NAN; expected.len()];
+        super::super::team::with_team(Some(&team), || conv.run(&input, &mut split));
+        assert!(
+            out.iter()
+                .zip(&split)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{g:?}"
+        );
     }
 
     #[test]
