@@ -556,6 +556,10 @@ pub struct InferConfig {
     /// instead of tract's im2col and matmul: 1.3-1.4x faster inference on the shipped model
     /// (docs/performance.md). false = tract's plan throughout.
     pub direct_convolutions: bool,
+    /// With `direct_convolutions`: the undilated 3x3 convolutions whose output tiles into 2x2
+    /// tiles and 16-tile panels run as Winograd's F(2x2, 3x3), 2.25x fewer multiplications
+    /// (docs/performance.md); false = the direct 3x3 kernel for them too.
+    pub winograd: bool,
     /// Radius of the local plane fit that gives each rim point's height in S_deform, metres
     /// (averages the depth noise instead of reading one pixel).
     pub rim_fit_radius_m: f64,
@@ -577,6 +581,7 @@ impl Default for InferConfig {
             threads: 1,
             helper_spin_us: 200,
             direct_convolutions: true,
+            winograd: true,
             rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,
             wrench_mass_kg: 0.3,

@@ -56,6 +56,9 @@ pub struct LoadOptions {
     /// Run the convolutions [`crate::direct_conv`] takes by its AVX2 kernels (where the CPU
     /// has AVX2 and FMA) instead of tract's im2col and matmul.
     pub direct_convolutions: bool,
+    /// With them, the undilated 3x3 convolutions by Winograd's F(2x2, 3x3)
+    /// ([`crate::direct_conv::winograd`]).
+    pub winograd: bool,
 }
 
 impl LoadOptions {
@@ -65,6 +68,7 @@ impl LoadOptions {
             threads: cfg.threads,
             helper_spin_us: cfg.helper_spin_us,
             direct_convolutions: cfg.direct_convolutions,
+            winograd: cfg.winograd,
         }
     }
 }
@@ -75,6 +79,7 @@ impl Default for LoadOptions {
             threads: 1,
             helper_spin_us: DEFAULT_HELPER_SPIN_US,
             direct_convolutions: true,
+            winograd: true,
         }
     }
 }
@@ -246,7 +251,7 @@ impl OnnxModel {
             .into_decluttered()
             .map_err(|e| startup(path, format!("simplification failed: {e}")))?;
         let direct = if options.direct_convolutions {
-            crate::direct_conv::substitute_direct_convolutions(&mut typed)
+            crate::direct_conv::substitute_direct_convolutions(&mut typed, options.winograd)
                 .map_err(|e| startup(path, format!("direct convolutions: {e}")))?
         } else {
             Substitution::default()

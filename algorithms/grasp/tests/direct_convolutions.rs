@@ -76,11 +76,16 @@ fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
                 | BuiltinModel::DynamoGraspNoPenalty
         ) {
             // Table 3.4's architecture: the stem, two downsamplings and the 1x1 head (patch
-            // kernels), four 3x3 convolutions; ReLU after all but the head.
+            // kernels), four 3x3 convolutions (the two undilated at 32x32 by Winograd, the two
+            // dilated direct); ReLU after all but the head.
             let count = |kind: &str| replaced.iter().filter(|(_, k)| k == kind).count();
             assert_eq!(
-                (count("DirectPatchify"), count("DirectConv3x3")),
-                (4, 4),
+                (
+                    count("DirectPatchify"),
+                    count("DirectConv3x3"),
+                    count("DirectWinograd3x3")
+                ),
+                (4, 2, 2),
                 "{which:?}"
             );
             assert!(

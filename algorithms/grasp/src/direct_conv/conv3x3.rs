@@ -155,7 +155,7 @@ impl Conv3x3 {
 
 /// Copy `input` (`[c_in][h_in][w_in]`) into `padded` (`[c_in][h_padded][w_padded]`) with
 /// zeros around it, one task per channel.
-fn pad_input(input: &[f32], g: &Conv3x3Geometry, padded: &mut [f32]) {
+pub(super) fn pad_input(input: &[f32], g: &Conv3x3Geometry, padded: &mut [f32]) {
     let (hp, wp) = (g.h_padded(), g.w_padded());
     assert_eq!(padded.len(), g.c_in * hp * wp, "padded length");
     let planes = SharedOut::new(padded);

@@ -27,6 +27,7 @@
 pub mod conv3x3;
 pub mod patchify;
 pub mod team;
+pub mod winograd;
 
 use conv3x3::{Conv3x3, Conv3x3Geometry};
 use patchify::{PatchGeometry, Patchify};
@@ -35,6 +36,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::DataFormat;
+use winograd::Winograd3x3;
 
 /// Output pixels per segment or panel: two 8-lane registers.
 const SEGMENT_PX: usize = 16;
@@ -66,6 +68,9 @@ fn block_rows(c_out: usize) -> usize {
 pub enum DirectKernel {
     /// Stride 1, 3x3, any padding and dilation.
     Conv3x3(Conv3x3),
+    /// Stride 1, 3x3, no dilation, by Winograd's F(2x2, 3x3) (the shapes
+    /// [`winograd::supported`] names).
+    Winograd3x3(Winograd3x3),
     /// Kernel = stride, no padding.
     Patchify(Patchify),
 }
@@ -88,8 +93,8 @@ impl Eq for DirectConv {}
 impl DirectConv {
     fn new(kernel: DirectKernel) -> Self {
         let (input_chw, output_chw) = match &kernel {
-            DirectKernel::Conv3x3(k) => {
-                let g = &k.geometry;
+            DirectKernel::Conv3x3(Conv3x3 { geometry: g, .. })
+            | DirectKernel::Winograd3x3(Winograd3x3 { geometry: g, .. }) => {
                 ([g.c_in, g.h_in, g.w_in], [g.c_out, g.h_out(), g.w_out()])
             }
             DirectKernel::Patchify(k) => {
@@ -108,6 +113,7 @@ impl DirectConv {
     pub fn relu(&self) -> bool {
         match &self.kernel {
             DirectKernel::Conv3x3(k) => k.relu,
+            DirectKernel::Winograd3x3(k) => k.relu,
             DirectKernel::Patchify(k) => k.relu,
         }
     }
@@ -115,6 +121,7 @@ impl DirectConv {
     fn set_relu(&mut self, relu: bool) {
         match &mut self.kernel {
             DirectKernel::Conv3x3(k) => k.relu = relu,
+            DirectKernel::Winograd3x3(k) => k.relu = relu,
             DirectKernel::Patchify(k) => k.relu = relu,
         }
     }
@@ -124,6 +131,7 @@ impl Op for DirectConv {
     fn name(&self) -> StaticName {
         match self.kernel {
             DirectKernel::Conv3x3(_) => "DirectConv3x3".into(),
+            DirectKernel::Winograd3x3(_) => "DirectWinograd3x3".into(),
             DirectKernel::Patchify(_) => "DirectPatchify".into(),
         }
     }
@@ -168,6 +176,9 @@ impl EvalOp for DirectConv {
                 DirectKernel::Conv3x3(k) => {
                     with_scratch(k.geometry.scratch_len(), |scratch| k.run(x, scratch, out))
                 }
+                DirectKernel::Winograd3x3(k) => {
+                    with_scratch(k.geometry.scratch_len(), |scratch| k.run(x, scratch, out))
+                }
                 DirectKernel::Patchify(k) => k.run(x, out),
             }
         }
@@ -176,19 +187,38 @@ impl EvalOp for DirectConv {
 }
 
 thread_local! {
-    /// The kernels' scratch on this thread, grown to the largest a plan needs on its first run
-    /// and kept: no allocation for it per frame.
+    /// The kernels' shared scratch on this thread (the padded input the team's tasks read),
+    /// grown to the largest a plan needs on its first run and kept: no allocation for it per
+    /// frame.
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// One task's own scratch on the thread that runs it (patch or Winograd panels), kept the
+    /// same way.
+    static PANEL_SCRATCH: std::cell::RefCell<Vec<f32>> =
+        const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Run `f` on `len` floats of this thread's scratch (contents unspecified).
-fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    SCRATCH.with_borrow_mut(|scratch| {
+/// Run `f` on `len` floats of `cell` (contents unspecified), grown if shorter.
+fn with_cell<R>(
+    cell: &'static std::thread::LocalKey<std::cell::RefCell<Vec<f32>>>,
+    len: usize,
+    f: impl FnOnce(&mut [f32]) -> R,
+) -> R {
+    cell.with_borrow_mut(|scratch| {
         if scratch.len() < len {
             scratch.resize(len, 0.0);
         }
         f(&mut scratch[..len])
     })
+}
+
+/// Run `f` on `len` floats of this thread's shared scratch.
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    with_cell(&SCRATCH, len, f)
+}
+
+/// Run `f` on `len` floats of this thread's panel scratch (a task's own).
+fn with_panel_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    with_cell(&PANEL_SCRATCH, len, f)
 }
 
 impl TypedOp for DirectConv {
@@ -227,7 +257,14 @@ pub struct Substitution {
 /// and every 1x1 convolution tract has already turned into an `EinSum` (`NIHW,OI->NOHW`, its
 /// bias `Add` folded in too); a model with none, or a CPU without AVX2 and FMA, is left as it
 /// is.
-pub fn substitute_direct_convolutions(model: &mut TypedModel) -> TractResult<Substitution> {
+///
+/// `winograd`: stride-1 undilated 3x3 convolutions of the shapes [`winograd::supported`] takes
+/// run as Winograd's F(2x2, 3x3) (2.25x fewer multiplications, a few more float roundings);
+/// otherwise by [`conv3x3`].
+pub fn substitute_direct_convolutions(
+    model: &mut TypedModel,
+    winograd: bool,
+) -> TractResult<Substitution> {
     let mut done = Substitution::default();
     if !cpu_supported() {
         return Ok(done);
@@ -236,7 +273,7 @@ pub fn substitute_direct_convolutions(model: &mut TypedModel) -> TractResult<Sub
         let node = model.node(id);
         // The op, and the last node of the chain it replaces (the convolution or its bias).
         let found = if let Some(conv) = node.op_as::<Conv>() {
-            direct_op_for(model, node, conv)?.map(|op| (op, id))
+            direct_op_for(model, node, conv, winograd)?.map(|op| (op, id))
         } else if let Some(einsum) = node.op_as::<EinSum>() {
             direct_op_for_einsum(model, node, einsum)?
         } else {
@@ -362,6 +399,7 @@ fn direct_op_for(
     model: &TypedModel,
     node: &TypedNode,
     conv: &Conv,
+    winograd: bool,
 ) -> TractResult<Option<DirectConv>> {
     let spec = &conv.pool_spec;
     if conv.q_params.is_some()
@@ -425,7 +463,11 @@ fn direct_op_for(
                 pad_right: after[1],
                 dilation: dilations[0],
             };
-            Conv3x3::new(g, weights, &bias, false).map(DirectKernel::Conv3x3)
+            if winograd && winograd::supported(&g) {
+                Winograd3x3::new(g, weights, &bias, false).map(DirectKernel::Winograd3x3)
+            } else {
+                Conv3x3::new(g, weights, &bias, false).map(DirectKernel::Conv3x3)
+            }
         } else if kh == kw
             && strides.iter().all(|&s| s == kh)
             && dilations.iter().all(|&d| d == 1)

@@ -15,7 +15,7 @@
 //! [`PANELS_PER_TASK`], each thread gathering into its own scratch.
 
 use super::team::{parallel_for, SharedOut};
-use super::{block_rows, with_scratch, SEGMENT_PX};
+use super::{block_rows, with_panel_scratch, SEGMENT_PX};
 
 /// Panels per task of the team (64 pixels: a few microseconds of work on the models' shapes).
 pub const PANELS_PER_TASK: usize = 4;
@@ -130,7 +130,7 @@ impl Patchify {
         let (w, b, relu) = (&self.packed[..], &self.bias[..], self.relu);
         parallel_for(panels.div_ceil(PANELS_PER_TASK), &|task| {
             let first = task * PANELS_PER_TASK;
-            with_scratch(g.scratch_len(), |scratch| {
+            with_panel_scratch(g.scratch_len(), |scratch| {
                 for panel in first..(first + PANELS_PER_TASK).min(panels) {
                     gather_panel(input, g, panel, scratch);
                     #[cfg(target_arch = "x86_64")]

@@ -1,0 +1,415 @@
+//! The stride-1, undilated 3x3 convolution by Winograd's minimal filtering F(2x2, 3x3)
+//! (Lavin and Gray, "Fast Algorithms for Convolutional Neural Networks", 2016): 16
+//! multiplications per 2x2 output tile and input channel instead of 36.
+//!
+//! With `g` a 3x3 kernel, `d` a 4x4 input tile (stride 2 between tiles) and
+//! `B^T = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]`, `G = [1 0 0; 1/2 1/2 1/2; 1/2 -1/2 1/2; 0 0
+//! 1]`, `A^T = [1 1 1 0; 0 1 -1 -1]`, the 2x2 outputs of one tile are
+//! `Y = A^T [sum over c of (G g_oc G^T) . (B^T d_c B)] A` (`.`: element by element). So:
+//! 1. At load, every kernel becomes `U = G g G^T`, packed `[xi][block][c_in][channel in block]`
+//!    for the 16 positions `xi` of the 4x4.
+//! 2. The input is copied into a zero-padded buffer ([`super::conv3x3`]'s copy).
+//! 3. For every panel of 16 tiles along one tile row: each input channel's 16 tiles become
+//!    `V = B^T d B` (the row's even and odd columns de-interleaved in registers, so the 16
+//!    tiles' values are whole vectors).
+//! 4. For every position `xi`, the 16 products over input channels are one matrix product,
+//!    `M[xi] = U[xi] V[xi]`, in the same 6 x 2 eight-lane accumulators as the other kernels.
+//! 5. `Y = A^T M A` per output channel, plus bias and ReLU, interleaved back to the output's
+//!    columns.
+//!
+//! Sums run in another order than the direct kernel's and the transforms round too: the
+//! outputs differ from the definition by a few float roundings more (the tests bound it).
+//! Panels are independent: they are split over this thread's [`super::team`].
+
+use super::conv3x3::{pad_input, Conv3x3Geometry};
+use super::team::{parallel_for, SharedOut};
+use super::{block_rows, with_panel_scratch, SEGMENT_PX};
+
+/// Positions of the 4x4 transformed tile.
+const XI: usize = 16;
+
+/// Floats between positions `xi` of a panel buffer with `channels` rows of 16: one row more
+/// than they hold, so that the 16 positions of one channel do not fall 4 KiB apart (for 64
+/// channels they would, and share one L1 set).
+fn xi_stride(channels: usize) -> usize {
+    (channels + 1) * SEGMENT_PX
+}
+
+/// `G` of the module docs.
+const G: [[f32; 3]; 4] = [
+    [1.0, 0.0, 0.0],
+    [0.5, 0.5, 0.5],
+    [0.5, -0.5, 0.5],
+    [0.0, 0.0, 1.0],
+];
+
+/// Whether the Winograd kernel runs this shape: stride 1 (the geometry's), no dilation, an
+/// even number of output rows and tile rows of whole 16-tile panels.
+pub fn supported(g: &Conv3x3Geometry) -> bool {
+    g.supported()
+        && g.dilation == 1
+        && g.h_out().is_multiple_of(2)
+        && g.w_out().is_multiple_of(2 * SEGMENT_PX)
+}
+
+/// A 3x3 convolution with its kernels in the Winograd domain.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Winograd3x3 {
+    /// The shape.
+    pub geometry: Conv3x3Geometry,
+    /// Output channels per block (6, 4, 2 or 1).
+    pub rows: usize,
+    /// `U`, `[xi][block][c_in][row in block]`.
+    packed: Vec<f32>,
+    /// One per output channel.
+    bias: Vec<f32>,
+    /// ReLU before the store.
+    pub relu: bool,
+}
+
+impl Winograd3x3 {
+    /// The convolution of `geometry` with weights `[c_out][c_in][3][3]` and one bias per
+    /// output channel; `None` where [`supported`] is not or the lengths do not match.
+    pub fn new(geometry: Conv3x3Geometry, oihw: &[f32], bias: &[f32], relu: bool) -> Option<Self> {
+        let g = geometry;
+        if !supported(&g) || oihw.len() != g.c_out * g.c_in * 9 || bias.len() != g.c_out {
+            return None;
+        }
+        let rows = block_rows(g.c_out);
+        let mut packed = vec![0.0; XI * g.c_out * g.c_in];
+        for o in 0..g.c_out {
+            for c in 0..g.c_in {
+                let k = &oihw[(o * g.c_in + c) * 9..][..9];
+                // U = G k G^T, in f64 so that the transform adds no rounding of its own.
+                for a in 0..4 {
+                    for b in 0..4 {
+                        let mut u = 0.0f64;
+                        for (i, ga) in G[a].iter().enumerate() {
+                            for (j, gb) in G[b].iter().enumerate() {
+                                u += f64::from(*ga) * f64::from(k[i * 3 + j]) * f64::from(*gb);
+                            }
+                        }
+                        let (block, r) = (o / rows, o % rows);
+                        packed
+                            [(((a * 4 + b) * (g.c_out / rows) + block) * g.c_in + c) * rows + r] =
+                            u as f32;
+                    }
+                }
+            }
+        }
+        Some(Self {
+            geometry: g,
+            rows,
+            packed,
+            bias: bias.to_vec(),
+            relu,
+        })
+    }
+
+    /// Floats of one thread's panel scratch: `V` (`[xi][c_in][16]`) and `M` (`[xi][c_out][16]`),
+    /// each position [`xi_stride`] apart.
+    pub fn panel_scratch_len(&self) -> usize {
+        XI * (xi_stride(self.geometry.c_in) + xi_stride(self.geometry.c_out))
+    }
+
+    /// Convolve `input` (`[c_in][h_in][w_in]`) into `out` (`[c_out][h_out][w_out]`) through
+    /// `scratch` (the padded input, [`Conv3x3Geometry::scratch_len`] floats, overwritten).
+    /// Only call where [`super::cpu_supported`].
+    pub fn run(&self, input: &[f32], scratch: &mut [f32], out: &mut [f32]) {
+        let g = &self.geometry;
+        assert_eq!(input.len(), g.c_in * g.h_in * g.w_in, "input length");
+        assert_eq!(scratch.len(), g.scratch_len(), "scratch length");
+        assert_eq!(out.len(), g.c_out * g.h_out() * g.w_out(), "output length");
+        assert!(super::cpu_supported(), "the CPU lacks AVX2 or FMA");
+        pad_input(input, g, scratch);
+        let padded: &[f32] = scratch;
+        let output = SharedOut::new(out);
+        let panels_per_row = g.w_out() / (2 * SEGMENT_PX);
+        let panels = g.h_out() / 2 * panels_per_row;
+        parallel_for(panels, &|panel| {
+            let (tile_row, first_tile) = (
+                panel / panels_per_row,
+                (panel % panels_per_row) * SEGMENT_PX,
+            );
+            with_panel_scratch(self.panel_scratch_len(), |buffer| {
+                let (v, m) = buffer.split_at_mut(XI * xi_stride(g.c_in));
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked above,
+                // `new` admitted only shapes `supported` takes, and each task writes only its
+                // own tiles' output pixels.
+                unsafe {
+                    transform_input(padded, g, tile_row, first_tile, v);
+                    match self.rows {
+                        6 => multiply::<6>(v, &self.packed, g, m),
+                        4 => multiply::<4>(v, &self.packed, g, m),
+                        2 => multiply::<2>(v, &self.packed, g, m),
+                        _ => multiply::<1>(v, &self.packed, g, m),
+                    }
+                    transform_output(m, g, &self.bias, self.relu, tile_row, first_tile, output);
+                }
+            })
+        });
+    }
+}
+
+/// The even and odd elements of the 16 floats in `lo`, `hi`: `(x0 x2 .. x14, x1 x3 .. x15)`.
+///
+/// # Safety
+/// AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn deinterleave(
+    lo: std::arch::x86_64::__m256,
+    hi: std::arch::x86_64::__m256,
+) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256) {
+    use std::arch::x86_64::*;
+    // [x0 x2 x8 x10 | x4 x6 x12 x14] per 128-bit lane, then the quarters back in order.
+    let evens = _mm256_shuffle_ps::<0b10_00_10_00>(lo, hi);
+    let odds = _mm256_shuffle_ps::<0b11_01_11_01>(lo, hi);
+    let order =
+        |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)));
+    (order(evens), order(odds))
+}
+
+/// Step 3: `v[xi][c][lane] = (B^T d B)[xi]` for the 16 tiles `first_tile + lane` of tile row
+/// `tile_row`, where `d[i][k] = padded[c][2 tile_row + i][2 tile + k]`.
+///
+/// # Safety
+/// AVX2 and FMA; `padded` and `v` have the lengths [`Winograd3x3::run`] gives them and the
+/// panel lies inside the output.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transform_input(
+    padded: &[f32],
+    g: &Conv3x3Geometry,
+    tile_row: usize,
+    first_tile: usize,
+    v: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let (hp, wp, c_in) = (g.h_padded(), g.w_padded(), g.c_in);
+    let (src, dst) = (padded.as_ptr(), v.as_mut_ptr());
+    for c in 0..c_in {
+        for half in 0..2 {
+            let tile = first_tile + 8 * half;
+            // u[i] = d[i] B: row i's four column combinations, for 8 tiles.
+            let mut u = [[_mm256_setzero_ps(); 4]; 4];
+            for (i, ui) in u.iter_mut().enumerate() {
+                // Columns 2 tile .. 2 tile + 17 of padded row 2 tile_row + i: the last read
+                // ends at 2 (first_tile + 16) + 2 <= w_out + 2 = w_padded.
+                let row = src.add((c * hp + 2 * tile_row + i) * wp + 2 * tile);
+                let (e0, o0) = deinterleave(_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8)));
+                let (e1, o1) =
+                    deinterleave(_mm256_loadu_ps(row.add(2)), _mm256_loadu_ps(row.add(10)));
+                *ui = [
+                    _mm256_sub_ps(e0, e1),
+                    _mm256_add_ps(o0, e1),
+                    _mm256_sub_ps(e1, o0),
+                    _mm256_sub_ps(o0, o1),
+                ];
+            }
+            // B^T u, column by column.
+            #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of all four rows
+            for j in 0..4 {
+                let rows = [
+                    _mm256_sub_ps(u[0][j], u[2][j]),
+                    _mm256_add_ps(u[1][j], u[2][j]),
+                    _mm256_sub_ps(u[2][j], u[1][j]),
+                    _mm256_sub_ps(u[1][j], u[3][j]),
+                ];
+                for (a, value) in rows.into_iter().enumerate() {
+                    let xi = a * 4 + j;
+                    let at = xi * xi_stride(c_in) + c * SEGMENT_PX + 8 * half;
+                    _mm256_storeu_ps(dst.add(at), value);
+                }
+            }
+        }
+    }
+}
+
+/// Step 4: `m[xi][o][lane] = sum over c of U[xi][o][c] v[xi][c][lane]`, in blocks of `R`
+/// output channels.
+///
+/// # Safety
+/// AVX2 and FMA; `v`, `packed` and `m` have the lengths [`Winograd3x3`] gives them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn multiply<const R: usize>(v: &[f32], packed: &[f32], g: &Conv3x3Geometry, m: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (c_in, c_out) = (g.c_in, g.c_out);
+    let blocks = c_out / R;
+    let zero = _mm256_setzero_ps();
+    for xi in 0..XI {
+        let v_xi = v.as_ptr().add(xi * xi_stride(c_in));
+        for block in 0..blocks {
+            let u_block = packed.as_ptr().add((xi * blocks + block) * c_in * R);
+            let mut acc = [[zero; 2]; R];
+            for c in 0..c_in {
+                let lo = _mm256_loadu_ps(v_xi.add(c * SEGMENT_PX));
+                let hi = _mm256_loadu_ps(v_xi.add(c * SEGMENT_PX + 8));
+                let u_c = u_block.add(c * R);
+                for (r, lanes) in acc.iter_mut().enumerate() {
+                    let w = _mm256_broadcast_ss(&*u_c.add(r));
+                    lanes[0] = _mm256_fmadd_ps(w, lo, lanes[0]);
+                    lanes[1] = _mm256_fmadd_ps(w, hi, lanes[1]);
+                }
+            }
+            for (r, lanes) in acc.iter().enumerate() {
+                let at = m
+                    .as_mut_ptr()
+                    .add(xi * xi_stride(c_out) + (block * R + r) * SEGMENT_PX);
+                _mm256_storeu_ps(at, lanes[0]);
+                _mm256_storeu_ps(at.add(8), lanes[1]);
+            }
+        }
+    }
+}
+
+/// Step 5: `Y = A^T M A + bias` (ReLU if asked) for every output channel of the panel's 16
+/// tiles, stored to output rows `2 tile_row`, `2 tile_row + 1`, columns `2 first_tile` onwards.
+///
+/// # Safety
+/// AVX2; `m` has the length [`Winograd3x3`] gives it, `out` the output's, the panel lies
+/// inside the output and no other thread writes its pixels meanwhile.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transform_output(
+    m: &[f32],
+    g: &Conv3x3Geometry,
+    bias: &[f32],
+    relu: bool,
+    tile_row: usize,
+    first_tile: usize,
+    out: SharedOut,
+) {
+    use std::arch::x86_64::*;
+    let (c_out, ho, wo) = (g.c_out, g.h_out(), g.w_out());
+    let zero = _mm256_setzero_ps();
+    let output = out.ptr();
+    for (o, &bias_o) in bias.iter().enumerate().take(c_out) {
+        let b = _mm256_set1_ps(bias_o);
+        for half in 0..2 {
+            let at = |xi: usize| {
+                _mm256_loadu_ps(
+                    m.as_ptr()
+                        .add(xi * xi_stride(c_out) + o * SEGMENT_PX + 8 * half),
+                )
+            };
+            // t = A^T M: rows 0 and 1, four columns each.
+            let mut t = [[zero; 4]; 2];
+            let [t0, t1] = &mut t;
+            for (col, (t0c, t1c)) in t0.iter_mut().zip(t1.iter_mut()).enumerate() {
+                let (m0, m1, m2, m3) = (at(col), at(4 + col), at(8 + col), at(12 + col));
+                *t0c = _mm256_add_ps(_mm256_add_ps(m0, m1), m2);
+                *t1c = _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3);
+            }
+            for (p, tp) in t.iter().enumerate() {
+                // Y[p] = t[p] A: the tile's left and right output pixel.
+                let mut left = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(tp[0], tp[1]), tp[2]), b);
+                let mut right = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(tp[1], tp[2]), tp[3]), b);
+                if relu {
+                    left = _mm256_max_ps(left, zero);
+                    right = _mm256_max_ps(right, zero);
+                }
+                // Interleave: pixel 2 lane is `left`, 2 lane + 1 is `right`.
+                let lo = _mm256_unpacklo_ps(left, right);
+                let hi = _mm256_unpackhi_ps(left, right);
+                let first = _mm256_permute2f128_ps::<0x20>(lo, hi);
+                let second = _mm256_permute2f128_ps::<0x31>(lo, hi);
+                let y = 2 * tile_row + p;
+                let x = 2 * (first_tile + 8 * half);
+                let row = output.add((o * ho + y) * wo + x);
+                _mm256_storeu_ps(row, first);
+                _mm256_storeu_ps(row.add(8), second);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::conv3x3::reference;
+    use super::super::tests::{assert_close, pseudo_random};
+    use super::*;
+
+    fn check(g: Conv3x3Geometry, relu: bool) {
+        let input = pseudo_random(g.c_in * g.h_in * g.w_in, 7);
+        let weights = pseudo_random(g.c_out * g.c_in * 9, 8);
+        let bias = pseudo_random(g.c_out, 9);
+        let mut expected = vec![0.0; g.c_out * g.h_out() * g.w_out()];
+        reference(&input, &g, &weights, &bias, relu, &mut expected);
+        let conv = Winograd3x3::new(g, &weights, &bias, relu).expect("a supported shape");
+        if !super::super::cpu_supported() {
+            return;
+        }
+        let mut scratch = vec![f32::NAN; g.scratch_len()];
+        let mut out = vec![f32::NAN; expected.len()];
+        conv.run(&input, &mut scratch, &mut out);
+        // The transforms' sums of up to 4 and 9 terms add their rounding to each product's.
+        assert_close(&out, &expected, g.c_in * 9 * 4, &format!("{g:?}"));
+        let team = super::super::team::Team::new(3, 50, "test-winograd").unwrap();
+        let mut split = vec![f32::NAN; expected.len()];
+        super::super::team::with_team(Some(&team), || conv.run(&input, &mut scratch, &mut split));
+        assert!(
+            out.iter()
+                .zip(&split)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{g:?}"
+        );
+    }
+
+    fn geometry(c_in: usize, c_out: usize, h: usize, w: usize, pad: usize) -> Conv3x3Geometry {
+        Conv3x3Geometry {
+            c_in,
+            c_out,
+            h_in: h,
+            w_in: w,
+            pad_top: pad,
+            pad_bottom: pad,
+            pad_left: pad,
+            pad_right: pad,
+            dilation: 1,
+        }
+    }
+
+    #[test]
+    fn winograd_is_the_convolution_for_every_block_size() {
+        for (c_in, c_out, relu) in [
+            (48, 48, true),
+            (64, 48, false),
+            (5, 4, true),
+            (3, 2, false),
+            (7, 5, true),
+        ] {
+            check(geometry(c_in, c_out, 32, 32, 1), relu);
+        }
+        // Two panels per tile row, several tile rows.
+        check(geometry(6, 12, 10, 64, 1), true);
+    }
+
+    #[test]
+    fn uneven_and_missing_padding_are_the_definitions() {
+        let mut g = geometry(3, 6, 34, 34, 0);
+        g.h_in = 8;
+        check(g, false);
+        let mut g = geometry(4, 6, 32, 31, 0);
+        g.pad_top = 1;
+        g.pad_bottom = 1;
+        g.pad_left = 2;
+        g.pad_right = 1;
+        check(g, true);
+    }
+
+    #[test]
+    fn shapes_the_tiles_do_not_cover_are_not_taken() {
+        let odd_rows = geometry(4, 8, 31, 32, 1);
+        let part_panel = geometry(4, 8, 32, 16, 1);
+        let mut dilated = geometry(4, 8, 32, 32, 2);
+        dilated.dilation = 2;
+        for g in [odd_rows, part_panel, dilated] {
+            assert!(!supported(&g), "{g:?}");
+            assert!(Winograd3x3::new(g, &vec![0.0; 8 * 4 * 9], &[0.0; 8], false).is_none());
+        }
+    }
+}
