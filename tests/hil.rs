@@ -174,12 +174,14 @@ fn doctor_reports_and_fails_on_what_is_missing() {
 #[test]
 fn doctor_says_which_convolutions_inference_runs() {
     let cpu = dynamo_grasp::direct_conv::cpu_supported();
-    for direct in [true, false] {
+    for (direct, winograd) in [(true, true), (true, false), (false, true)] {
         let v = run_json(&[
             "doctor".into(),
             "--json".into(),
             "--set".into(),
             format!("infer.direct_convolutions={direct}"),
+            "--set".into(),
+            format!("infer.winograd={winograd}"),
         ]);
         let check = v
             .as_array()
@@ -195,7 +197,12 @@ fn doctor_says_which_convolutions_inference_runs() {
             .clone();
         let found = check["found"].as_str().unwrap();
         let runs_direct = cpu && direct;
-        assert_eq!(found.ends_with("direct kernels"), runs_direct, "{check}");
+        assert_eq!(found.contains(": direct kernels"), runs_direct, "{check}");
+        assert_eq!(
+            found.contains("Winograd"),
+            runs_direct && winograd,
+            "{check}"
+        );
         assert_eq!(
             check["status"],
             if runs_direct { "ok" } else { "warn" },

@@ -123,16 +123,25 @@ fn idle_states_check(cfg: &dynamo_rt_config::Config, needs_rt: bool) -> Check {
 /// with AVX2 and FMA; elsewhere tract's own plan runs, slower.
 fn convolution_kernels_check(cfg: &dynamo_rt_config::Config) -> Check {
     let cpu = dynamo_grasp::direct_conv::cpu_supported();
-    let asked = cfg.infer.direct_convolutions;
+    let (asked, winograd) = (cfg.infer.direct_convolutions, cfg.infer.winograd);
+    let runs = match (cpu && asked, winograd) {
+        (true, true) => "direct kernels, Winograd F(2x2, 3x3) for the undilated 3x3",
+        (true, false) => "direct kernels",
+        (false, _) => "tract's im2col and matmul",
+    };
     Check {
-        what: "inference convolutions (infer.direct_convolutions)".into(),
+        what: "inference convolutions (infer.direct_convolutions, infer.winograd)".into(),
         found: format!(
-            "CPU {}; direct_convolutions = {asked}: {}",
-            if cpu { "has AVX2 and FMA" } else { "lacks AVX2 or FMA (or is not x86-64)" },
-            if cpu && asked { "direct kernels" } else { "tract's im2col and matmul" }
+            "CPU {}; direct_convolutions = {asked}, winograd = {winograd}: {runs}",
+            if cpu {
+                "has AVX2 and FMA"
+            } else {
+                "lacks AVX2 or FMA (or is not x86-64)"
+            },
         ),
         status: if cpu && asked { "ok" } else { "warn" },
-        hint: "on x86-64 with AVX2 and FMA, infer.direct_convolutions = true (the default) runs                the models' convolutions 1.35-1.45x faster than tract's plan"
+        hint: "on x86-64 with AVX2 and FMA, infer.direct_convolutions = true and infer.winograd = \
+               true (the defaults) run the shipped model 1.7-1.8x faster than tract's plan"
             .into(),
     }
 }
