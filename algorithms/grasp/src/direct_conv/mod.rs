@@ -20,7 +20,11 @@
 //! that ONNX's Relu becomes folded into it when it is the convolution's only reader; so does
 //! every 1x1 convolution that tract's simplification already turned into an `EinSum`
 //! (`NIHW,OI->NOHW`, with its bias `Add`), as a patch convolution of f = 1. The rest of
-//! the plan, and every convolution neither kernel takes, stay tract's. Sums run in another
+//! the plan, and every convolution neither kernel takes, stay tract's. Where asked, the
+//! undilated 3x3 convolutions whose outputs tile into 2x2 tiles and 16-tile panels run as
+//! Winograd's F(2x2, 3x3) instead ([`winograd`]: 2.25x fewer multiplications). Every kernel
+//! splits its rows or panels over this thread's [`team`] (the caller and `threads - 1`
+//! helpers; none by default). Sums run in another
 //! order than tract's, so outputs differ from tract's plan by float rounding (the tests bound it
 //! against each kernel's definition and against tract on the shipped model).
 
