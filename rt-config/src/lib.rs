@@ -560,6 +560,10 @@ pub struct InferConfig {
     /// tiles and 16-tile panels run as Winograd's F(2x2, 3x3), 2.25x fewer multiplications
     /// (docs/performance.md); false = the direct 3x3 kernel for them too.
     pub winograd: bool,
+    /// Softmax and layer norm over a tensor's last axis (the Linformer reference's attention
+    /// and token norms) by dynamo's AVX2 row kernels instead of tract's, where the CPU has AVX2
+    /// and FMA (docs/performance.md).
+    pub direct_rows: bool,
     /// Radius of the local plane fit that gives each rim point's height in S_deform, metres
     /// (averages the depth noise instead of reading one pixel).
     pub rim_fit_radius_m: f64,
@@ -582,6 +586,7 @@ impl Default for InferConfig {
             helper_spin_us: 200,
             direct_convolutions: true,
             winograd: true,
+            direct_rows: true,
             rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,
             wrench_mass_kg: 0.3,

@@ -17,6 +17,7 @@ pub mod crop;
 pub mod dbscan;
 pub mod decider;
 pub mod direct_conv;
+pub mod direct_rows;
 pub mod normals;
 pub mod onnx;
 pub mod planner;

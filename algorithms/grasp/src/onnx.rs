@@ -17,6 +17,7 @@
 
 use crate::direct_conv::team::{with_team, Team};
 use crate::direct_conv::Substitution;
+use crate::direct_rows::RowOps;
 use dynamo_contract::{
     AffordanceMaps, CropTensor, RejectReason, GRID, GRID_CELLS, MAX_MAPS, TENSOR_CHANNELS,
     TENSOR_CHANNELS_RGB,
@@ -38,6 +39,8 @@ pub struct OnnxModel {
     executor: Executor,
     /// The convolutions run by dynamo's direct kernels ([`crate::direct_conv`]).
     direct: Substitution,
+    /// The softmax and layer norm nodes run by dynamo's row kernels ([`crate::direct_rows`]).
+    row_ops: RowOps,
     /// The helpers those kernels split each convolution with (`threads` > 1 and some
     /// convolution substituted).
     team: Option<Team>,
@@ -59,6 +62,9 @@ pub struct LoadOptions {
     /// With them, the undilated 3x3 convolutions by Winograd's F(2x2, 3x3)
     /// ([`crate::direct_conv::winograd`]).
     pub winograd: bool,
+    /// Run softmax and layer norm over the last axis by dynamo's AVX2 row kernels
+    /// ([`crate::direct_rows`]) instead of tract's (where the CPU has AVX2 and FMA).
+    pub direct_rows: bool,
 }
 
 impl LoadOptions {
@@ -69,6 +75,7 @@ impl LoadOptions {
             helper_spin_us: cfg.helper_spin_us,
             direct_convolutions: cfg.direct_convolutions,
             winograd: cfg.winograd,
+            direct_rows: cfg.direct_rows,
         }
     }
 }
@@ -80,6 +87,7 @@ impl Default for LoadOptions {
             helper_spin_us: DEFAULT_HELPER_SPIN_US,
             direct_convolutions: true,
             winograd: true,
+            direct_rows: true,
         }
     }
 }
@@ -256,6 +264,12 @@ impl OnnxModel {
         } else {
             Substitution::default()
         };
+        let row_ops = if options.direct_rows {
+            crate::direct_rows::substitute_direct_row_ops(&mut typed)
+                .map_err(|e| startup(path, format!("direct row kernels: {e}")))?
+        } else {
+            RowOps::default()
+        };
         let plan = typed
             .into_optimized()
             .map_err(|e| startup(path, format!("optimisation failed: {e}")))?
@@ -279,6 +293,7 @@ impl OnnxModel {
             output_name,
             executor: executor_for(options.threads),
             direct,
+            row_ops,
             team,
         };
         for _ in 0..2 {
@@ -321,6 +336,12 @@ impl OnnxModel {
     /// The input and output node names.
     pub fn io_names(&self) -> (&str, &str) {
         (&self.input_name, &self.output_name)
+    }
+
+    /// The softmax and layer norm nodes run by dynamo's row kernels (none where the CPU lacks
+    /// AVX2 and FMA, the option is off or the model has none).
+    pub fn direct_row_ops(&self) -> RowOps {
+        self.row_ops
     }
 
     /// Threads one inference runs on (the caller's and the direct kernels' helpers).

@@ -4,6 +4,7 @@
 
 use dynamo_contract::{boxed_zeroed, AffordanceMaps, CropTensor, GRID, GRID_CELLS};
 use dynamo_grasp::direct_conv::cpu_supported;
+use dynamo_grasp::direct_rows::RowOps;
 use dynamo_grasp::onnx::{LoadOptions, OnnxModel};
 use dynamo_grasp::scorer::builtin_model;
 use dynamo_rt_config::BuiltinModel;
@@ -159,4 +160,44 @@ fn two_threads_give_one_threads_maps_bit_for_bit() {
             );
         }
     }
+}
+
+#[test]
+fn the_direct_row_kernels_give_tracts_maps_on_the_linformer_reference() {
+    // The reference model's attention (12 softmax nodes over rows of 64 scores) and its 27
+    // layer norms.
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/reference/dynamo_grasp_linformer.onnx");
+    let load = |direct_rows| {
+        let options = LoadOptions {
+            direct_rows,
+            ..LoadOptions::default()
+        };
+        OnnxModel::load_with(&path, &options).expect("the reference model loads")
+    };
+    let (mut ours, mut theirs) = (load(true), load(false));
+    assert_eq!(theirs.direct_row_ops(), RowOps::default());
+    let expected = if cpu_supported() {
+        RowOps {
+            softmax: 12,
+            layer_norm: 27,
+        }
+    } else {
+        RowOps::default()
+    };
+    assert_eq!(ours.direct_row_ops(), expected);
+    let t = crop_like_tensor();
+    let (mut a, mut b) = (
+        boxed_zeroed::<AffordanceMaps>(),
+        boxed_zeroed::<AffordanceMaps>(),
+    );
+    ours.run(&t, &mut a).expect("runs");
+    theirs.run(&t, &mut b).expect("runs");
+    let worst = a.maps[..GRID_CELLS]
+        .iter()
+        .zip(&b.maps[..GRID_CELLS])
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    println!("Linformer: largest difference to tract's row ops {worst:e}");
+    assert!(worst <= 1e-4, "maps differ by {worst}");
 }
