@@ -23,26 +23,53 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::nn::{LayerNorm, Softmax, SoftmaxKind};
 
-/// Softmax over the last axis, rows of `row_len` values (module docs).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct DirectSoftmax {
-    /// Values per row (the last axis).
-    pub row_len: usize,
+/// Which row kernel a [`DirectRows`] node runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RowKernel {
+    /// Softmax.
+    Softmax,
+    /// Layer normalisation without the affine part; the epsilon under the square root as its
+    /// f32 bits (so that the op is `Eq` and `Hash`).
+    LayerNorm {
+        /// `eps.to_bits()`.
+        eps_bits: u32,
+    },
 }
 
-impl Op for DirectSoftmax {
+/// One softmax or layer norm node over the last axis, rows of `row_len` values (module docs).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct DirectRows {
+    /// Values per row (the last axis).
+    pub row_len: usize,
+    /// What each row gets.
+    pub kernel: RowKernel,
+}
+
+impl Op for DirectRows {
     fn name(&self) -> StaticName {
-        "DirectSoftmax".into()
+        match self.kernel {
+            RowKernel::Softmax => "DirectSoftmax".into(),
+            RowKernel::LayerNorm { .. } => "DirectLayerNorm".into(),
+        }
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("rows of {}", self.row_len)])
+        Ok(vec![match self.kernel {
+            RowKernel::Softmax => format!("rows of {}", self.row_len),
+            RowKernel::LayerNorm { eps_bits } => {
+                format!(
+                    "rows of {}, eps {:e}",
+                    self.row_len,
+                    f32::from_bits(eps_bits)
+                )
+            }
+        }])
     }
 
     op_as_typed_op!();
 }
 
-impl EvalOp for DirectSoftmax {
+impl EvalOp for DirectRows {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
@@ -52,84 +79,30 @@ impl EvalOp for DirectSoftmax {
             let values = view.as_slice_mut::<f32>()?;
             ensure!(
                 self.row_len > 0 && values.len().is_multiple_of(self.row_len),
-                "DirectSoftmax: {} values are not rows of {}",
+                "{}: {} values are not rows of {}",
+                self.name(),
                 values.len(),
                 self.row_len
             );
-            for row in values.chunks_exact_mut(self.row_len) {
-                softmax_row(row);
+            let rows = values.chunks_exact_mut(self.row_len);
+            match self.kernel {
+                RowKernel::Softmax => rows.for_each(softmax_row),
+                RowKernel::LayerNorm { eps_bits } => {
+                    let eps = f32::from_bits(eps_bits);
+                    rows.for_each(|row| layer_norm_row(row, eps));
+                }
             }
         }
         Ok(tvec!(tensor.into_tvalue()))
     }
 }
 
-impl TypedOp for DirectSoftmax {
+impl TypedOp for DirectRows {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         ensure!(
             inputs.len() == 1 && inputs[0].datum_type == f32::datum_type(),
-            "DirectSoftmax takes one f32 input"
-        );
-        Ok(tvec!(f32::fact(inputs[0].shape.clone())))
-    }
-
-    as_op!();
-}
-
-/// Layer normalisation over the last axis, rows of `row_len` values, without the affine part
-/// (module docs).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct DirectLayerNorm {
-    /// Values per row (the last axis).
-    pub row_len: usize,
-    /// The epsilon under the square root, as its f32 bits (so that the op is `Eq` and `Hash`).
-    pub eps_bits: u32,
-}
-
-impl Op for DirectLayerNorm {
-    fn name(&self) -> StaticName {
-        "DirectLayerNorm".into()
-    }
-
-    fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!(
-            "rows of {}, eps {:e}",
-            self.row_len,
-            f32::from_bits(self.eps_bits)
-        )])
-    }
-
-    op_as_typed_op!();
-}
-
-impl EvalOp for DirectLayerNorm {
-    op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let mut tensor = args_1!(inputs).into_tensor();
-        {
-            let mut view = tensor.try_as_plain_ram_mut()?;
-            let values = view.as_slice_mut::<f32>()?;
-            ensure!(
-                self.row_len > 0 && values.len().is_multiple_of(self.row_len),
-                "DirectLayerNorm: {} values are not rows of {}",
-                values.len(),
-                self.row_len
-            );
-            let eps = f32::from_bits(self.eps_bits);
-            for row in values.chunks_exact_mut(self.row_len) {
-                layer_norm_row(row, eps);
-            }
-        }
-        Ok(tvec!(tensor.into_tvalue()))
-    }
-}
-
-impl TypedOp for DirectLayerNorm {
-    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        ensure!(
-            inputs.len() == 1 && inputs[0].datum_type == f32::datum_type(),
-            "DirectLayerNorm takes one f32 input"
+            "{} takes one f32 input",
+            self.name()
         );
         Ok(tvec!(f32::fact(inputs[0].shape.clone())))
     }
@@ -322,14 +295,14 @@ unsafe fn softmax_row_avx2(row: &mut [f32]) {
 /// What [`substitute_direct_row_ops`] replaced.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RowOps {
-    /// `Softmax` nodes now [`DirectSoftmax`].
+    /// `Softmax` nodes now [`RowKernel::Softmax`].
     pub softmax: usize,
-    /// `LayerNorm` nodes now [`DirectLayerNorm`].
+    /// `LayerNorm` nodes now [`RowKernel::LayerNorm`].
     pub layer_norm: usize,
 }
 
 /// Replace every f32 `Softmax` and affine-free `LayerNorm` over the last axis of a decluttered
-/// model by [`DirectSoftmax`] and [`DirectLayerNorm`] (where the CPU has AVX2 and FMA).
+/// model by [`DirectRows`] nodes (where the CPU has AVX2 and FMA).
 pub fn substitute_direct_row_ops(model: &mut TypedModel) -> TractResult<RowOps> {
     let mut done = RowOps::default();
     if !crate::direct_conv::cpu_supported() {
@@ -351,7 +324,7 @@ pub fn substitute_direct_row_ops(model: &mut TypedModel) -> TractResult<RowOps> 
         if fact.datum_type != f32::datum_type() || rank == 0 || row_len == 0 {
             continue;
         }
-        let op: Box<dyn TypedOp> = if let Some(softmax) = node.op_as::<Softmax>() {
+        let kernel = if let Some(softmax) = node.op_as::<Softmax>() {
             if softmax.kind != SoftmaxKind::Softmax
                 || softmax.quant_output_dt.is_some()
                 || *softmax.axes != [rank - 1]
@@ -359,23 +332,23 @@ pub fn substitute_direct_row_ops(model: &mut TypedModel) -> TractResult<RowOps> 
                 continue;
             }
             done.softmax += 1;
-            Box::new(DirectSoftmax { row_len })
+            RowKernel::Softmax
         } else if let Some(norm) = node.op_as::<LayerNorm>() {
             if norm.axis != rank - 1 || node.inputs.len() != 1 || norm.eps.len() != 1 {
                 continue;
             }
             let eps = norm.eps.cast_to_scalar::<f32>()?;
             done.layer_norm += 1;
-            Box::new(DirectLayerNorm {
-                row_len,
+            RowKernel::LayerNorm {
                 eps_bits: eps.to_bits(),
-            })
+            }
         } else {
             continue;
         };
         let name = node.name.clone();
         let mut patch = TypedModelPatch::new(format!("direct row op {name}"));
         let x = patch.tap_model(model, node.inputs[0])?;
+        let op = DirectRows { row_len, kernel };
         let wire = patch.wire_node(format!("{name}.direct"), op, &[x])?[0];
         patch.shunt_outside(model, OutletId::new(id, 0), wire)?;
         patch.obliterate(id)?;

@@ -272,33 +272,45 @@ pub fn reference(
 }
 
 #[cfg(test)]
-mod tests {
-    use super::super::tests::{assert_close, pseudo_random};
+pub(super) mod tests {
+    use super::super::tests::{assert_close, assert_same_on_a_team, pseudo_random};
     use super::*;
 
-    fn check(g: Conv3x3Geometry, relu: bool) {
+    /// A 3x3 kernel (`make` builds it from weights and bias, `run` runs it on an input, a
+    /// padded-input scratch and an output) against the definition on random data, within the
+    /// rounding of `terms` products per output, and split over a team bit for bit.
+    pub(in super::super) fn check_3x3<K>(
+        g: Conv3x3Geometry,
+        relu: bool,
+        terms: usize,
+        make: impl Fn(&[f32], &[f32]) -> Option<K>,
+        run: impl Fn(&K, &[f32], &mut [f32], &mut [f32]),
+    ) {
         let input = pseudo_random(g.c_in * g.h_in * g.w_in, 1);
         let weights = pseudo_random(g.c_out * g.c_in * 9, 2);
         let bias = pseudo_random(g.c_out, 3);
         let mut expected = vec![0.0; g.c_out * g.h_out() * g.w_out()];
         reference(&input, &g, &weights, &bias, relu, &mut expected);
-        let conv = Conv3x3::new(g, &weights, &bias, relu).expect("a supported shape");
+        let conv = make(&weights, &bias).expect("a supported shape");
         if !super::super::cpu_supported() {
             return;
         }
         let mut scratch = vec![f32::NAN; g.scratch_len()];
         let mut out = vec![f32::NAN; expected.len()];
-        conv.run(&input, &mut scratch, &mut out);
-        assert_close(&out, &expected, g.c_in * 9, &format!("{g:?}"));
-        // Split over a team of three: the same values, bit for bit.
-        let team = super::super::team::Team::new(3, 50, "test-conv3x3").unwrap();
-        let mut split = vec![f32::NAN; expected.len()];
-        super::super::team::with_team(Some(&team), || conv.run(&input, &mut scratch, &mut split));
-        assert!(
-            out.iter()
-                .zip(&split)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{g:?}"
+        run(&conv, &input, &mut scratch, &mut out);
+        assert_close(&out, &expected, terms, &format!("{g:?}"));
+        assert_same_on_a_team(&out, &format!("{g:?}"), |split| {
+            run(&conv, &input, &mut scratch, split)
+        });
+    }
+
+    fn check(g: Conv3x3Geometry, relu: bool) {
+        check_3x3(
+            g,
+            relu,
+            g.c_in * 9,
+            |w, b| Conv3x3::new(g, w, b, relu),
+            |k, x, scratch, out| k.run(x, scratch, out),
         );
     }
 

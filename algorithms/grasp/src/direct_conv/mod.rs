@@ -67,6 +67,34 @@ fn block_rows(c_out: usize) -> usize {
         .unwrap_or(1)
 }
 
+/// `acc[r] += w[k R + r] * panel[k][0..16]` for every `k < depth`: the product at the heart of
+/// the patch and Winograd kernels (a panel of 16 pixels or tiles, `R x 2` eight-lane
+/// accumulators, one weight broadcast per output channel).
+///
+/// # Safety
+/// AVX2 and FMA; `panel` holds `depth x 16` floats and `w` `depth x R`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn panel_product<const R: usize>(
+    acc: &mut [[std::arch::x86_64::__m256; 2]; R],
+    panel: *const f32,
+    w: *const f32,
+    depth: usize,
+) {
+    use std::arch::x86_64::*;
+    for k in 0..depth {
+        let lo = _mm256_loadu_ps(panel.add(k * SEGMENT_PX));
+        let hi = _mm256_loadu_ps(panel.add(k * SEGMENT_PX + 8));
+        let w_k = w.add(k * R);
+        for (r, lanes) in acc.iter_mut().enumerate() {
+            let w = _mm256_broadcast_ss(&*w_k.add(r));
+            lanes[0] = _mm256_fmadd_ps(w, lo, lanes[0]);
+            lanes[1] = _mm256_fmadd_ps(w, hi, lanes[1]);
+        }
+    }
+}
+
 /// Which kernel a [`DirectConv`] runs.
 #[derive(Debug, Clone, PartialEq)]
 pub enum DirectKernel {
@@ -499,6 +527,21 @@ pub(crate) mod tests {
         use rand::{RngExt, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         (0..n).map(|_| rng.random_range(-0.5..0.5)).collect()
+    }
+
+    /// `run` (writing a kernel's output) split over a team of three threads gives `single`, the
+    /// one-thread output, bit for bit.
+    pub fn assert_same_on_a_team(single: &[f32], what: &str, run: impl FnOnce(&mut [f32])) {
+        let team = super::team::Team::new(3, 50, "test-team").unwrap();
+        let mut split = vec![f32::NAN; single.len()];
+        super::team::with_team(Some(&team), || run(&mut split));
+        assert!(
+            single
+                .iter()
+                .zip(&split)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{what}: the team's output differs"
+        );
     }
 
     /// Every output within float rounding of a sum of `terms` products of values in [-0.5, 0.5).

@@ -282,16 +282,7 @@ unsafe fn kernel<const R: usize>(
                 let b = _mm256_set1_ps(bias[block * R + r]);
                 *lanes = [b, b];
             }
-            for kk in 0..k {
-                let lo = _mm256_loadu_ps(p.add(kk * SEGMENT_PX));
-                let hi = _mm256_loadu_ps(p.add(kk * SEGMENT_PX + 8));
-                let w_k = w_block.add(kk * R);
-                for (r, lanes) in acc.iter_mut().enumerate() {
-                    let w = _mm256_broadcast_ss(&*w_k.add(r));
-                    lanes[0] = _mm256_fmadd_ps(w, lo, lanes[0]);
-                    lanes[1] = _mm256_fmadd_ps(w, hi, lanes[1]);
-                }
-            }
+            super::panel_product(&mut acc, p, w_block, k);
             for (r, lanes) in acc.iter().enumerate() {
                 let (lo, hi) = if relu {
                     (_mm256_max_ps(lanes[0], zero), _mm256_max_ps(lanes[1], zero))
@@ -337,7 +328,7 @@ pub fn reference(
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{assert_close, pseudo_random};
+    use super::super::tests::{assert_close, assert_same_on_a_team, pseudo_random};
     use super::*;
 
     fn check(g: PatchGeometry, relu: bool) {
@@ -354,15 +345,7 @@ mod tests {
         conv.run(&input, &mut out);
         assert_close(&out, &expected, g.k(), &format!("{g:?}"));
         // Split over a team of three: the same values, bit for bit.
-        let team = super::super::team::Team::new(3, 50, "test-patchify").unwrap();
-        let mut split = vec![f32::NAN; expected.len()];
-        super::super::team::with_team(Some(&team), || conv.run(&input, &mut split));
-        assert!(
-            out.iter()
-                .zip(&split)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{g:?}"
-        );
+        assert_same_on_a_team(&out, &format!("{g:?}"), |split| conv.run(&input, split));
     }
 
     #[test]

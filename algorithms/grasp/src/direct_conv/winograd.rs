@@ -245,16 +245,7 @@ unsafe fn multiply<const R: usize>(v: &[f32], packed: &[f32], g: &Conv3x3Geometr
         for block in 0..blocks {
             let u_block = packed.as_ptr().add((xi * blocks + block) * c_in * R);
             let mut acc = [[zero; 2]; R];
-            for c in 0..c_in {
-                let lo = _mm256_loadu_ps(v_xi.add(c * SEGMENT_PX));
-                let hi = _mm256_loadu_ps(v_xi.add(c * SEGMENT_PX + 8));
-                let u_c = u_block.add(c * R);
-                for (r, lanes) in acc.iter_mut().enumerate() {
-                    let w = _mm256_broadcast_ss(&*u_c.add(r));
-                    lanes[0] = _mm256_fmadd_ps(w, lo, lanes[0]);
-                    lanes[1] = _mm256_fmadd_ps(w, hi, lanes[1]);
-                }
-            }
+            super::panel_product(&mut acc, v_xi, u_block, c_in);
             for (r, lanes) in acc.iter().enumerate() {
                 let at = m
                     .as_mut_ptr()
@@ -329,33 +320,17 @@ unsafe fn transform_output(
 
 #[cfg(test)]
 mod tests {
-    use super::super::conv3x3::reference;
-    use super::super::tests::{assert_close, pseudo_random};
+    use super::super::conv3x3::tests::check_3x3;
     use super::*;
 
     fn check(g: Conv3x3Geometry, relu: bool) {
-        let input = pseudo_random(g.c_in * g.h_in * g.w_in, 7);
-        let weights = pseudo_random(g.c_out * g.c_in * 9, 8);
-        let bias = pseudo_random(g.c_out, 9);
-        let mut expected = vec![0.0; g.c_out * g.h_out() * g.w_out()];
-        reference(&input, &g, &weights, &bias, relu, &mut expected);
-        let conv = Winograd3x3::new(g, &weights, &bias, relu).expect("a supported shape");
-        if !super::super::cpu_supported() {
-            return;
-        }
-        let mut scratch = vec![f32::NAN; g.scratch_len()];
-        let mut out = vec![f32::NAN; expected.len()];
-        conv.run(&input, &mut scratch, &mut out);
         // The transforms' sums of up to 4 and 9 terms add their rounding to each product's.
-        assert_close(&out, &expected, g.c_in * 9 * 4, &format!("{g:?}"));
-        let team = super::super::team::Team::new(3, 50, "test-winograd").unwrap();
-        let mut split = vec![f32::NAN; expected.len()];
-        super::super::team::with_team(Some(&team), || conv.run(&input, &mut scratch, &mut split));
-        assert!(
-            out.iter()
-                .zip(&split)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{g:?}"
+        check_3x3(
+            g,
+            relu,
+            g.c_in * 9 * 4,
+            |w, b| Winograd3x3::new(g, w, b, relu),
+            |k, x, scratch, out| k.run(x, scratch, out),
         );
     }
 
