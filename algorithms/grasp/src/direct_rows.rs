@@ -176,7 +176,7 @@ pub fn softmax_row(row: &mut [f32]) {
     softmax_row_scalar(row);
 }
 
-/// The same without SIMD (CPUs without AVX2, and the tests' reference for the structure).
+/// The same without SIMD, with the standard library's `exp` (CPUs without AVX2 and FMA).
 fn softmax_row_scalar(row: &mut [f32]) {
     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0f32;

@@ -351,17 +351,12 @@ impl OnnxModel {
 
     /// One run of the plan on `input`, with this model's executor and helpers.
     fn run_plan(&mut self, input: Tensor) -> TractResult<TVec<TValue>> {
-        if let Some(team) = &self.team {
-            team.wake();
-        }
-        let (state, exec, team) = (&mut self.state, self.executor.clone(), self.team.as_ref());
-        let result = with_team(team, || {
-            multithread_tract_scope(exec, || state.run(tvec!(input.into_tvalue())))
-        });
-        if let Some(team) = team {
-            team.rest();
-        }
-        result
+        with_threads(
+            &mut self.state,
+            &self.executor,
+            self.team.as_ref(),
+            |state| state.run(tvec!(input.into_tvalue())),
+        )
     }
 
     /// Run on one tensor; write the maps into the loaned sample.
@@ -394,6 +389,26 @@ impl OnnxModel {
     }
 }
 
+/// Run `f` on the plan's state under `executor` (tract's matmuls) and `team` (the direct
+/// kernels' helpers, woken first, a no-op where they are awake, and let rest after).
+fn with_threads<R>(
+    state: &mut TypedSimpleState,
+    executor: &Executor,
+    team: Option<&Team>,
+    f: impl FnOnce(&mut TypedSimpleState) -> R,
+) -> R {
+    if let Some(team) = team {
+        team.wake();
+    }
+    let result = with_team(team, || {
+        multithread_tract_scope(executor.clone(), || f(state))
+    });
+    if let Some(team) = team {
+        team.rest();
+    }
+    result
+}
+
 /// Time spent in one node of the optimised plan over profiled runs ([`OnnxModel::profile`]).
 #[derive(Debug, Clone)]
 pub struct NodeProfile {
@@ -418,13 +433,12 @@ impl OnnxModel {
         let mut order = Vec::with_capacity(nodes);
         let mut names = vec![(String::new(), String::new()); nodes];
         for run in 0..runs.max(1) {
-            let (state, exec, team) = (&mut self.state, self.executor.clone(), self.team.as_ref());
             let mut times = vec![0u64; nodes];
-            if let Some(team) = team {
-                team.wake();
-            }
-            with_team(team, || {
-                multithread_tract_scope(exec, || {
+            with_threads(
+                &mut self.state,
+                &self.executor,
+                self.team.as_ref(),
+                |state| {
                     state.run_plan_with_eval(
                         tvec!(input.clone().into_tvalue()),
                         |ctx, op_state, node, inputs| {
@@ -439,8 +453,8 @@ impl OnnxModel {
                             out
                         },
                     )
-                })
-            })
+                },
+            )
             .map_err(|e| e.to_string())?;
             for (n, ns) in times.into_iter().enumerate() {
                 per_node_ns[n].push(ns);
