@@ -556,8 +556,8 @@ pub struct InferConfig {
     /// instead of tract's im2col and matmul: 1.3-1.4x faster inference on the shipped model
     /// (docs/performance.md). false = tract's plan throughout.
     pub direct_convolutions: bool,
-    /// With `direct_convolutions`: the undilated 3x3 convolutions whose output tiles into 2x2
-    /// tiles and 16-tile panels run as Winograd's F(2x2, 3x3), 2.25x fewer multiplications
+    /// With `direct_convolutions`: the stride-1 3x3 convolutions whose output (each dilation
+    /// phase's) tiles into 2x2 tiles and 16-tile panels run as Winograd's F(2x2, 3x3), 2.25x fewer multiplications
     /// (docs/performance.md); false = the direct 3x3 kernel for them too.
     pub winograd: bool,
     /// Softmax and layer norm over a tensor's last axis (the Linformer reference's attention

@@ -59,7 +59,7 @@ pub struct LoadOptions {
     /// Run the convolutions [`crate::direct_conv`] takes by its AVX2 kernels (where the CPU
     /// has AVX2 and FMA) instead of tract's im2col and matmul.
     pub direct_convolutions: bool,
-    /// With them, the undilated 3x3 convolutions by Winograd's F(2x2, 3x3)
+    /// With them, the stride-1 3x3 convolutions (each dilation phase) by Winograd's F(2x2, 3x3)
     /// ([`crate::direct_conv::winograd`]).
     pub winograd: bool,
     /// Run softmax and layer norm over the last axis by dynamo's AVX2 row kernels

@@ -77,8 +77,8 @@ fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
                 | BuiltinModel::DynamoGraspNoPenalty
         ) {
             // Table 3.4's architecture: the stem, two downsamplings and the 1x1 head (patch
-            // kernels), four 3x3 convolutions (the two undilated at 32x32 by Winograd, the two
-            // dilated direct); ReLU after all but the head.
+            // kernels), four 3x3 convolutions by Winograd (the two undilated at 32x32 and the
+            // two dilated at 16x16, phase by phase); ReLU after all but the head.
             let count = |kind: &str| replaced.iter().filter(|(_, k)| k == kind).count();
             assert_eq!(
                 (
@@ -86,7 +86,7 @@ fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
                     count("DirectConv3x3"),
                     count("DirectWinograd3x3")
                 ),
-                (4, 2, 2),
+                (4, 0, 4),
                 "{which:?}"
             );
             assert!(

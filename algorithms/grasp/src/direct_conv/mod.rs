@@ -21,8 +21,9 @@
 //! every 1x1 convolution that tract's simplification already turned into an `EinSum`
 //! (`NIHW,OI->NOHW`, with its bias `Add`), as a patch convolution of f = 1. The rest of
 //! the plan, and every convolution neither kernel takes, stay tract's. Where asked, the
-//! undilated 3x3 convolutions whose outputs tile into 2x2 tiles and 16-tile panels run as
-//! Winograd's F(2x2, 3x3) instead ([`winograd`]: 2.25x fewer multiplications). Every kernel
+//! stride-1 3x3 convolutions whose outputs (each dilation phase's) tile into 2x2 tiles and
+//! 16-tile panels run as Winograd's F(2x2, 3x3) instead ([`winograd`]: 2.25x fewer
+//! multiplications). Every kernel
 //! splits its rows or panels over this thread's [`team`] (the caller and `threads - 1`
 //! helpers; none by default). Sums run in another
 //! order than tract's, so outputs differ from tract's plan by float rounding (the tests bound it
@@ -290,7 +291,7 @@ pub struct Substitution {
 /// bias `Add` folded in too); a model with none, or a CPU without AVX2 and FMA, is left as it
 /// is.
 ///
-/// `winograd`: stride-1 undilated 3x3 convolutions of the shapes [`winograd::supported`] takes
+/// `winograd`: stride-1 3x3 convolutions of the shapes [`winograd::supported`] takes
 /// run as Winograd's F(2x2, 3x3) (2.25x fewer multiplications, a few more float roundings);
 /// otherwise by [`conv3x3`].
 pub fn substitute_direct_convolutions(

@@ -1,4 +1,4 @@
-//! The stride-1, undilated 3x3 convolution by Winograd's minimal filtering F(2x2, 3x3)
+//! The stride-1 3x3 convolution (any dilation) by Winograd's minimal filtering F(2x2, 3x3)
 //! (Lavin and Gray, "Fast Algorithms for Convolutional Neural Networks", 2016): 16
 //! multiplications per 2x2 output tile and input channel instead of 36.
 //!
@@ -9,13 +9,23 @@
 //! 1. At load, every kernel becomes `U = G g G^T`, packed `[xi][block][c_in][channel in block]`
 //!    for the 16 positions `xi` of the 4x4.
 //! 2. The input is copied into a zero-padded buffer ([`super::conv3x3`]'s copy).
-//! 3. For every panel of 16 tiles along one tile row: each input channel's 16 tiles become
-//!    `V = B^T d B` (the row's even and odd columns de-interleaved in registers, so the 16
-//!    tiles' values are whole vectors).
+//! 3. For every panel of 16 tiles: each input channel's 16 tiles become `V = B^T d B`. Where
+//!    the panel is 16 tiles along one tile row of an undilated convolution, from whole rows
+//!    (the row's even and odd columns de-interleaved in registers, so the 16 tiles' values are
+//!    whole vectors); otherwise each of the 16 values `d[i][k]` is one gather over the tiles.
 //! 4. For every position `xi`, the 16 products over input channels are one matrix product,
 //!    `M[xi] = U[xi] V[xi]`, in the same 6 x 2 eight-lane accumulators as the other kernels.
 //! 5. `Y = A^T M A` per output channel, plus bias and ReLU, interleaved back to the output's
-//!    columns.
+//!    columns (a row panel) or stored pixel by pixel.
+//!
+//! A convolution of dilation `D` is `D x D` undilated ones: output pixels
+//! `(D y + py, D x + px)` read only input pixels of the same phase `(py, px)`, with the
+//! kernel's taps one phase pixel apart. So its tiles are those of the phases, each 2x2 tile
+//! covering output pixels `D` apart: tile `(ty, tx)` of phase `(py, px)` has its top left
+//! output at `(2 D ty + py, 2 D tx + px)` and reads the 4x4 input pixels `D` apart from there.
+//! Tiles are numbered phase by phase, row by row, and panels are 16 consecutive tiles (for the
+//! model's 16x16 outputs at dilation 2, one phase each). Undilated, the same numbering makes a
+//! panel 16 tiles of one tile row wherever a tile row holds a multiple of 16.
 //!
 //! Sums run in another order than the direct kernel's and the transforms round too: the
 //! outputs differ from the definition by a few float roundings more (the tests bound it).
@@ -43,13 +53,57 @@ const G: [[f32; 3]; 4] = [
     [0.0, 0.0, 1.0],
 ];
 
-/// Whether the Winograd kernel runs this shape: stride 1 (the geometry's), no dilation, an
-/// even number of output rows and tile rows of whole 16-tile panels.
+/// Whether the Winograd kernel runs this shape: output rows and columns of whole 2x2 tiles
+/// in every phase (multiples of `2 dilation`) and whole 16-tile panels.
 pub fn supported(g: &Conv3x3Geometry) -> bool {
-    g.supported()
-        && g.dilation == 1
-        && g.h_out().is_multiple_of(2)
-        && g.w_out().is_multiple_of(2 * SEGMENT_PX)
+    let (d, ho, wo) = (g.dilation, g.h_out(), g.w_out());
+    g.c_in > 0
+        && g.c_out > 0
+        && d > 0
+        && ho > 0
+        && wo > 0
+        && ho.is_multiple_of(2 * d)
+        && wo.is_multiple_of(2 * d)
+        && (ho * wo / 4).is_multiple_of(SEGMENT_PX)
+        // Gather offsets within one padded plane are i32.
+        && g.h_padded() * g.w_padded() <= i32::MAX as usize
+}
+
+/// The 16 tiles of one panel.
+// One per panel task, on its stack: the size difference costs nothing there.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PanelTiles {
+    /// Undilated, 16 consecutive tiles of tile row `tile_row` from tile column `first_tile`.
+    Row { tile_row: usize, first_tile: usize },
+    /// Any other: each tile's top-left output pixel `(y, x)` (its pixels and its input's are
+    /// `dilation` apart from there).
+    Scattered([(usize, usize); SEGMENT_PX]),
+}
+
+impl PanelTiles {
+    /// The tiles of panel `panel` of a [`supported`] shape (module docs: phase by phase, row
+    /// by row).
+    fn of(g: &Conv3x3Geometry, panel: usize) -> Self {
+        let d = g.dilation;
+        let (tile_rows, tile_cols) = (g.h_out() / (2 * d), g.w_out() / (2 * d));
+        if d == 1 && tile_cols.is_multiple_of(SEGMENT_PX) {
+            let first = panel * SEGMENT_PX;
+            return PanelTiles::Row {
+                tile_row: first / tile_cols,
+                first_tile: first % tile_cols,
+            };
+        }
+        let mut tiles = [(0, 0); SEGMENT_PX];
+        for (lane, tile) in tiles.iter_mut().enumerate() {
+            let t = panel * SEGMENT_PX + lane;
+            let (phase, within) = (t / (tile_rows * tile_cols), t % (tile_rows * tile_cols));
+            let (py, px) = (phase / d, phase % d);
+            let (ty, tx) = (within / tile_cols, within % tile_cols);
+            *tile = (2 * d * ty + py, 2 * d * tx + px);
+        }
+        PanelTiles::Scattered(tiles)
+    }
 }
 
 /// A 3x3 convolution with its kernels in the Winograd domain.
@@ -124,13 +178,9 @@ impl Winograd3x3 {
         pad_input(input, g, scratch);
         let padded: &[f32] = scratch;
         let output = SharedOut::new(out);
-        let panels_per_row = g.w_out() / (2 * SEGMENT_PX);
-        let panels = g.h_out() / 2 * panels_per_row;
+        let panels = g.h_out() * g.w_out() / 4 / SEGMENT_PX;
         parallel_for(panels, &|panel| {
-            let (tile_row, first_tile) = (
-                panel / panels_per_row,
-                (panel % panels_per_row) * SEGMENT_PX,
-            );
+            let tiles = PanelTiles::of(g, panel);
             with_panel_scratch(self.panel_scratch_len(), |buffer| {
                 let (v, m) = buffer.split_at_mut(XI * xi_stride(g.c_in));
                 #[cfg(target_arch = "x86_64")]
@@ -138,14 +188,22 @@ impl Winograd3x3 {
                 // `new` admitted only shapes `supported` takes, and each task writes only its
                 // own tiles' output pixels.
                 unsafe {
-                    transform_input(padded, g, tile_row, first_tile, v);
+                    match tiles {
+                        PanelTiles::Row {
+                            tile_row,
+                            first_tile,
+                        } => transform_input_row(padded, g, tile_row, first_tile, v),
+                        PanelTiles::Scattered(origins) => {
+                            transform_input_gathered(padded, g, &origins, v)
+                        }
+                    }
                     match self.rows {
                         6 => multiply::<6>(v, &self.packed, g, m),
                         4 => multiply::<4>(v, &self.packed, g, m),
                         2 => multiply::<2>(v, &self.packed, g, m),
                         _ => multiply::<1>(v, &self.packed, g, m),
                     }
-                    transform_output(m, g, &self.bias, self.relu, tile_row, first_tile, output);
+                    transform_output(m, g, &self.bias, self.relu, &tiles, output);
                 }
             })
         });
@@ -172,15 +230,67 @@ unsafe fn deinterleave(
     (order(evens), order(odds))
 }
 
-/// Step 3: `v[xi][c][lane] = (B^T d B)[xi]` for the 16 tiles `first_tile + lane` of tile row
-/// `tile_row`, where `d[i][k] = padded[c][2 tile_row + i][2 tile + k]`.
+/// `v[xi][c][8 half + lane] = (B^T u)[xi]` for `u = d B` of 8 tiles (`u[i][j]`, row `i` of
+/// the tile times column `j` of `B`).
 ///
 /// # Safety
-/// AVX2 and FMA; `padded` and `v` have the lengths [`Winograd3x3::run`] gives them and the
-/// panel lies inside the output.
+/// AVX2; `v` holds [`XI`] positions of [`xi_stride`]`(c_in)` floats and `c < c_in`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn transform_input(
+#[inline]
+unsafe fn store_transformed(
+    u: &[[std::arch::x86_64::__m256; 4]; 4],
+    c_in: usize,
+    c: usize,
+    half: usize,
+    v: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    // B^T u, column by column.
+    #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of all four rows
+    for j in 0..4 {
+        let rows = [
+            _mm256_sub_ps(u[0][j], u[2][j]),
+            _mm256_add_ps(u[1][j], u[2][j]),
+            _mm256_sub_ps(u[2][j], u[1][j]),
+            _mm256_sub_ps(u[1][j], u[3][j]),
+        ];
+        for (a, value) in rows.into_iter().enumerate() {
+            let xi = a * 4 + j;
+            let at = xi * xi_stride(c_in) + c * SEGMENT_PX + 8 * half;
+            _mm256_storeu_ps(v.add(at), value);
+        }
+    }
+}
+
+/// `d B` for one row `d0..d3` of 8 tiles.
+///
+/// # Safety
+/// AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn row_times_b(
+    [d0, d1, d2, d3]: [std::arch::x86_64::__m256; 4],
+) -> [std::arch::x86_64::__m256; 4] {
+    use std::arch::x86_64::*;
+    [
+        _mm256_sub_ps(d0, d2),
+        _mm256_add_ps(d1, d2),
+        _mm256_sub_ps(d2, d1),
+        _mm256_sub_ps(d1, d3),
+    ]
+}
+
+/// Step 3 for a row panel: `v[xi][c][lane] = (B^T d B)[xi]` for the 16 tiles `first_tile +
+/// lane` of tile row `tile_row`, where `d[i][k] = padded[c][2 tile_row + i][2 tile + k]`.
+///
+/// # Safety
+/// AVX2 and FMA; `padded` and `v` have the lengths [`Winograd3x3::run`] gives them, the
+/// convolution is undilated and the panel lies inside the output.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transform_input_row(
     padded: &[f32],
     g: &Conv3x3Geometry,
     tile_row: usize,
@@ -193,7 +303,6 @@ unsafe fn transform_input(
     for c in 0..c_in {
         for half in 0..2 {
             let tile = first_tile + 8 * half;
-            // u[i] = d[i] B: row i's four column combinations, for 8 tiles.
             let mut u = [[_mm256_setzero_ps(); 4]; 4];
             for (i, ui) in u.iter_mut().enumerate() {
                 // Columns 2 tile .. 2 tile + 17 of padded row 2 tile_row + i: the last read
@@ -202,28 +311,52 @@ unsafe fn transform_input(
                 let (e0, o0) = deinterleave(_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8)));
                 let (e1, o1) =
                     deinterleave(_mm256_loadu_ps(row.add(2)), _mm256_loadu_ps(row.add(10)));
-                *ui = [
-                    _mm256_sub_ps(e0, e1),
-                    _mm256_add_ps(o0, e1),
-                    _mm256_sub_ps(e1, o0),
-                    _mm256_sub_ps(o0, o1),
-                ];
+                *ui = row_times_b([e0, o0, e1, o1]);
             }
-            // B^T u, column by column.
-            #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of all four rows
-            for j in 0..4 {
-                let rows = [
-                    _mm256_sub_ps(u[0][j], u[2][j]),
-                    _mm256_add_ps(u[1][j], u[2][j]),
-                    _mm256_sub_ps(u[2][j], u[1][j]),
-                    _mm256_sub_ps(u[1][j], u[3][j]),
-                ];
-                for (a, value) in rows.into_iter().enumerate() {
-                    let xi = a * 4 + j;
-                    let at = xi * xi_stride(c_in) + c * SEGMENT_PX + 8 * half;
-                    _mm256_storeu_ps(dst.add(at), value);
-                }
+            store_transformed(&u, c_in, c, half, dst);
+        }
+    }
+}
+
+/// Step 3 for any panel: as [`transform_input_row`] for the tiles with top-left output pixels
+/// `origins`, where `d[i][k] = padded[c][y + D i][x + D k]` (`D` the dilation), each `d[i][k]`
+/// of 8 tiles one gather.
+///
+/// # Safety
+/// AVX2 and FMA; `padded` and `v` have the lengths [`Winograd3x3::run`] gives them, the shape
+/// is [`supported`] and the tiles lie inside the output.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transform_input_gathered(
+    padded: &[f32],
+    g: &Conv3x3Geometry,
+    origins: &[(usize, usize); SEGMENT_PX],
+    v: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let (hp, wp, c_in, d) = (g.h_padded(), g.w_padded(), g.c_in, g.dilation);
+    let (src, dst) = (padded.as_ptr(), v.as_mut_ptr());
+    // Each lane's offset in a padded plane (below `i32::MAX`: `supported`); the furthest read,
+    // (y + 3 D, x + 3 D), lies inside the plane since (y + D, x + D) is an output pixel.
+    let lanes = |half: usize| {
+        let mut at = [0i32; 8];
+        for (lane, offset) in at.iter_mut().enumerate() {
+            let (y, x) = origins[8 * half + lane];
+            *offset = (y * wp + x) as i32;
+        }
+        _mm256_loadu_si256(at.as_ptr().cast())
+    };
+    let offsets = [lanes(0), lanes(1)];
+    for c in 0..c_in {
+        let plane = src.add(c * hp * wp);
+        for (half, &offset) in offsets.iter().enumerate() {
+            let mut u = [[_mm256_setzero_ps(); 4]; 4];
+            for (i, ui) in u.iter_mut().enumerate() {
+                let row = plane.add(i * d * wp);
+                let at = |k: usize| _mm256_i32gather_ps::<4>(row.add(k * d), offset);
+                *ui = row_times_b([at(0), at(1), at(2), at(3)]);
             }
+            store_transformed(&u, c_in, c, half, dst);
         }
     }
 }
@@ -258,7 +391,8 @@ unsafe fn multiply<const R: usize>(v: &[f32], packed: &[f32], g: &Conv3x3Geometr
 }
 
 /// Step 5: `Y = A^T M A + bias` (ReLU if asked) for every output channel of the panel's 16
-/// tiles, stored to output rows `2 tile_row`, `2 tile_row + 1`, columns `2 first_tile` onwards.
+/// tiles: a row panel's to output rows `2 tile_row`, `2 tile_row + 1`, columns `2 first_tile`
+/// onwards, interleaved in registers; any other tile's pixel by pixel (`dilation` apart).
 ///
 /// # Safety
 /// AVX2; `m` has the length [`Winograd3x3`] gives it, `out` the output's, the panel lies
@@ -270,12 +404,11 @@ unsafe fn transform_output(
     g: &Conv3x3Geometry,
     bias: &[f32],
     relu: bool,
-    tile_row: usize,
-    first_tile: usize,
+    tiles: &PanelTiles,
     out: SharedOut,
 ) {
     use std::arch::x86_64::*;
-    let (c_out, ho, wo) = (g.c_out, g.h_out(), g.w_out());
+    let (c_out, ho, wo, d) = (g.c_out, g.h_out(), g.w_out(), g.dilation);
     let zero = _mm256_setzero_ps();
     let output = out.ptr();
     for (o, &bias_o) in bias.iter().enumerate().take(c_out) {
@@ -303,16 +436,34 @@ unsafe fn transform_output(
                     left = _mm256_max_ps(left, zero);
                     right = _mm256_max_ps(right, zero);
                 }
-                // Interleave: pixel 2 lane is `left`, 2 lane + 1 is `right`.
-                let lo = _mm256_unpacklo_ps(left, right);
-                let hi = _mm256_unpackhi_ps(left, right);
-                let first = _mm256_permute2f128_ps::<0x20>(lo, hi);
-                let second = _mm256_permute2f128_ps::<0x31>(lo, hi);
-                let y = 2 * tile_row + p;
-                let x = 2 * (first_tile + 8 * half);
-                let row = output.add((o * ho + y) * wo + x);
-                _mm256_storeu_ps(row, first);
-                _mm256_storeu_ps(row.add(8), second);
+                let plane = output.add(o * ho * wo);
+                match *tiles {
+                    PanelTiles::Row {
+                        tile_row,
+                        first_tile,
+                    } => {
+                        // Interleave: pixel 2 lane is `left`, 2 lane + 1 is `right`.
+                        let lo = _mm256_unpacklo_ps(left, right);
+                        let hi = _mm256_unpackhi_ps(left, right);
+                        let first = _mm256_permute2f128_ps::<0x20>(lo, hi);
+                        let second = _mm256_permute2f128_ps::<0x31>(lo, hi);
+                        let y = 2 * tile_row + p;
+                        let x = 2 * (first_tile + 8 * half);
+                        let row = plane.add(y * wo + x);
+                        _mm256_storeu_ps(row, first);
+                        _mm256_storeu_ps(row.add(8), second);
+                    }
+                    PanelTiles::Scattered(origins) => {
+                        let (mut lefts, mut rights) = ([0.0f32; 8], [0.0f32; 8]);
+                        _mm256_storeu_ps(lefts.as_mut_ptr(), left);
+                        _mm256_storeu_ps(rights.as_mut_ptr(), right);
+                        for (lane, &(y, x)) in origins[8 * half..8 * half + 8].iter().enumerate() {
+                            let at = plane.add((y + p * d) * wo + x);
+                            *at = lefts[lane];
+                            *at.add(d) = rights[lane];
+                        }
+                    }
+                }
             }
         }
     }
@@ -376,13 +527,41 @@ mod tests {
         check(g, true);
     }
 
+    fn dilated(c_in: usize, c_out: usize, h: usize, w: usize, dilation: usize) -> Conv3x3Geometry {
+        Conv3x3Geometry {
+            dilation,
+            ..geometry(c_in, c_out, h, w, dilation)
+        }
+    }
+
+    #[test]
+    fn dilated_convolutions_run_phase_by_phase() {
+        // The model's enc3 pair: 16x16 at dilation 2, one phase a panel.
+        check(dilated(64, 64, 16, 16, 2), true);
+        check(dilated(5, 6, 16, 16, 2), false);
+        // Panels across phases (8 tiles a phase) and across tile rows, dilation 3, and uneven
+        // padding.
+        check(dilated(3, 4, 8, 16, 2), true);
+        check(dilated(4, 2, 24, 24, 3), false);
+        let mut g = dilated(3, 4, 16, 16, 2);
+        g.pad_top = 1;
+        g.pad_bottom = 3;
+        check(g, true);
+    }
+
+    #[test]
+    fn undilated_panels_that_are_not_one_tile_row_are_gathered() {
+        // 8 tiles a tile row: each panel spans two.
+        check(geometry(4, 6, 16, 16, 1), true);
+        check(geometry(3, 4, 8, 32, 1), false);
+    }
+
     #[test]
     fn shapes_the_tiles_do_not_cover_are_not_taken() {
         let odd_rows = geometry(4, 8, 31, 32, 1);
-        let part_panel = geometry(4, 8, 32, 16, 1);
-        let mut dilated = geometry(4, 8, 32, 32, 2);
-        dilated.dilation = 2;
-        for g in [odd_rows, part_panel, dilated] {
+        let part_panel = geometry(4, 8, 8, 4, 1);
+        let odd_phase_rows = dilated(4, 8, 14, 16, 2);
+        for g in [odd_rows, part_panel, odd_phase_rows] {
             assert!(!supported(&g), "{g:?}");
             assert!(Winograd3x3::new(g, &vec![0.0; 8 * 4 * 9], &[0.0; 8], false).is_none());
         }

@@ -125,7 +125,7 @@ fn convolution_kernels_check(cfg: &dynamo_rt_config::Config) -> Check {
     let cpu = dynamo_grasp::direct_conv::cpu_supported();
     let (asked, winograd) = (cfg.infer.direct_convolutions, cfg.infer.winograd);
     let runs = match (cpu && asked, winograd) {
-        (true, true) => "direct kernels, Winograd F(2x2, 3x3) for the undilated 3x3",
+        (true, true) => "direct kernels, Winograd F(2x2, 3x3) for the 3x3",
         (true, false) => "direct kernels",
         (false, _) => "tract's im2col and matmul",
     };
