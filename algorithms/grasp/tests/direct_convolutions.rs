@@ -4,6 +4,7 @@
 
 use dynamo_contract::{boxed_zeroed, AffordanceMaps, CropTensor, GRID, GRID_CELLS};
 use dynamo_grasp::direct_conv::cpu_supported;
+use dynamo_grasp::direct_conv::head::SigmoidFit;
 use dynamo_grasp::direct_rows::RowOps;
 use dynamo_grasp::onnx::{LoadOptions, OnnxModel};
 use dynamo_grasp::scorer::builtin_model;
@@ -76,17 +77,21 @@ fn the_direct_kernels_give_tracts_maps_on_every_builtin_model() {
                 | BuiltinModel::DynamoGraspMsr
                 | BuiltinModel::DynamoGraspNoPenalty
         ) {
-            // Table 3.4's architecture: the stem, two downsamplings and the 1x1 head (patch
-            // kernels), four 3x3 convolutions by Winograd (the two undilated at 32x32 and the
-            // two dilated at 16x16, phase by phase); ReLU after all but the head.
+            // Table 3.4's architecture: the stem and two downsamplings (patch kernels), four
+            // 3x3 convolutions by Winograd (the two undilated at 32x32 and the two dilated at
+            // 16x16, phase by phase), the 1x1 head fused with its sigmoid, DepthToSpace and
+            // mask (where tract runs a sigmoid kernel the fused head reproduces; else a patch
+            // kernel); ReLU after all but the head.
             let count = |kind: &str| replaced.iter().filter(|(_, k)| k == kind).count();
+            let fused = SigmoidFit::of_tract().is_some();
             assert_eq!(
                 (
                     count("DirectPatchify"),
                     count("DirectConv3x3"),
-                    count("DirectWinograd3x3")
+                    count("DirectWinograd3x3"),
+                    count("DirectHead")
                 ),
-                (4, 0, 4),
+                (3 + usize::from(!fused), 0, 4, usize::from(fused)),
                 "{which:?}"
             );
             assert!(

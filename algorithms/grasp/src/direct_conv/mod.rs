@@ -30,6 +30,7 @@
 //! against each kernel's definition and against tract on the shipped model).
 
 pub mod conv3x3;
+pub mod head;
 pub mod patchify;
 pub mod team;
 pub mod winograd;
@@ -308,7 +309,27 @@ pub fn substitute_direct_convolutions(
         let found = if let Some(conv) = node.op_as::<Conv>() {
             direct_op_for(model, node, conv, winograd)?.map(|op| (op, id))
         } else if let Some(einsum) = node.op_as::<EinSum>() {
-            direct_op_for_einsum(model, node, einsum)?
+            let Some(conv) = one_by_one(model, node, einsum)? else {
+                continue;
+            };
+            if let Some(fold) = head::fold(model, &conv)? {
+                let name = node.name.clone();
+                let mut patch = TypedModelPatch::new(format!("direct head {name}"));
+                let inputs = [
+                    patch.tap_model(model, fold.inputs[0])?,
+                    patch.tap_model(model, fold.inputs[1])?,
+                ];
+                let wire = patch.wire_node(format!("{name}.head"), fold.op, &inputs)?[0];
+                patch.shunt_outside(model, OutletId::new(fold.end, 0), wire)?;
+                for absorbed in fold.absorbed {
+                    patch.obliterate(absorbed)?;
+                }
+                patch.apply(model)?;
+                done.replaced.push((name, "DirectHead".into()));
+                continue;
+            }
+            Patchify::new(conv.geometry, &conv.weights, &conv.bias, false)
+                .map(|k| (DirectConv::new(DirectKernel::Patchify(k)), conv.last))
         } else {
             None
         };
@@ -370,14 +391,27 @@ fn relu_reading(model: &TypedModel, id: usize) -> TractResult<Option<usize>> {
     Ok(zero.then_some(reader))
 }
 
-/// The patch kernel (f = 1) for an `EinSum` `NIHW,OI->NOHW` with constant `OI` weights (a 1x1
-/// convolution as tract's simplification leaves it), with the `Add` of a `[1, O, 1, 1]`
-/// constant after it as its bias; and the last node it replaces.
-fn direct_op_for_einsum(
+/// A 1x1 convolution as tract's simplification leaves it: an `EinSum` `NIHW,OI->NOHW` with
+/// constant `OI` weights, and the `Add` of a `[1, O, 1, 1]` constant after it as its bias.
+pub(crate) struct OneByOne {
+    /// Its shape (a patch convolution of f = 1).
+    pub geometry: PatchGeometry,
+    /// `[c_out][c_in]`.
+    pub weights: Vec<f32>,
+    /// One per output channel (zeros where there is no `Add`).
+    pub bias: Vec<f32>,
+    /// The `EinSum` node.
+    pub first: usize,
+    /// The last node of the convolution: the bias `Add`, or the `EinSum`.
+    pub last: usize,
+}
+
+/// The 1x1 convolution `node` is, if it is one ([`OneByOne`]).
+fn one_by_one(
     model: &TypedModel,
     node: &TypedNode,
     einsum: &EinSum,
-) -> TractResult<Option<(DirectConv, usize)>> {
+) -> TractResult<Option<OneByOne>> {
     let (inputs, outputs) = einsum.axes.to_strs();
     let letters = |s: &str| s.chars().collect::<Vec<char>>();
     let (Some(a), Some(b), Some(c)) = (inputs.first(), inputs.get(1), outputs.first()) else {
@@ -415,16 +449,21 @@ fn direct_op_for_einsum(
         }
         _ => (node.id, vec![0.0; c_out]),
     };
-    let g = PatchGeometry {
+    let geometry = PatchGeometry {
         c_in,
         c_out,
         h_in,
         w_in,
         factor: 1,
     };
-    let weights = weights.try_as_plain_ram()?;
-    Ok(Patchify::new(g, weights.as_slice::<f32>()?, &bias, false)
-        .map(|k| (DirectConv::new(DirectKernel::Patchify(k)), last)))
+    let weights = weights.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    Ok(Some(OneByOne {
+        geometry,
+        weights,
+        bias,
+        first: node.id,
+        last,
+    }))
 }
 
 /// The direct op for one `Conv` node, or `None` where neither kernel takes it.
