@@ -169,12 +169,19 @@ fn doctor_reports_and_fails_on_what_is_missing() {
     }
 }
 
-/// The convolution check follows the CPU and `infer.direct_convolutions`: off is a warning
-/// naming tract's plan wherever the kernels could run.
+/// The convolution check follows the CPU, `infer.direct_convolutions`, `winograd` and
+/// `avx512`: off is a warning naming tract's plan wherever the kernels could run.
 #[test]
 fn doctor_says_which_convolutions_inference_runs() {
+    use dynamo_grasp::direct_conv::Lanes;
     let cpu = dynamo_grasp::direct_conv::cpu_supported();
-    for (direct, winograd) in [(true, true), (true, false), (false, true)] {
+    let cpu_avx512 = Lanes::detect(true) == Lanes::Avx512;
+    for (direct, winograd, avx512) in [
+        (true, true, true),
+        (true, false, true),
+        (false, true, true),
+        (true, true, false),
+    ] {
         let v = run_json(&[
             "doctor".into(),
             "--json".into(),
@@ -182,6 +189,8 @@ fn doctor_says_which_convolutions_inference_runs() {
             format!("infer.direct_convolutions={direct}"),
             "--set".into(),
             format!("infer.winograd={winograd}"),
+            "--set".into(),
+            format!("infer.avx512={avx512}"),
         ]);
         let check = v
             .as_array()
@@ -201,6 +210,11 @@ fn doctor_says_which_convolutions_inference_runs() {
         assert_eq!(
             found.contains("Winograd"),
             runs_direct && winograd,
+            "{check}"
+        );
+        assert_eq!(
+            found.contains("products in AVX-512 registers"),
+            runs_direct && avx512 && cpu_avx512,
             "{check}"
         );
         assert_eq!(

@@ -560,6 +560,10 @@ pub struct InferConfig {
     /// phase's) tiles into 2x2 tiles and 16-tile panels run as Winograd's F(2x2, 3x3), 2.25x fewer multiplications
     /// (docs/performance.md); false = the direct 3x3 kernel for them too.
     pub winograd: bool,
+    /// With `direct_convolutions`: the patch and Winograd kernels' matrix products in 16-lane
+    /// AVX-512 registers where the CPU has AVX-512F (the same sums, so the same maps;
+    /// docs/performance.md); false = 8-lane AVX2 throughout.
+    pub avx512: bool,
     /// Softmax and layer norm over a tensor's last axis (the Linformer reference's attention
     /// and token norms) by dynamo's AVX2 row kernels instead of tract's, where the CPU has AVX2
     /// and FMA (docs/performance.md).
@@ -586,6 +590,7 @@ impl Default for InferConfig {
             helper_spin_us: 200,
             direct_convolutions: true,
             winograd: true,
+            avx512: true,
             direct_rows: true,
             rim_fit_radius_m: 0.006,
             normal_radius_m: 0.025,

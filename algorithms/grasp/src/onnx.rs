@@ -62,6 +62,9 @@ pub struct LoadOptions {
     /// With them, the stride-1 3x3 convolutions (each dilation phase) by Winograd's F(2x2, 3x3)
     /// ([`crate::direct_conv::winograd`]).
     pub winograd: bool,
+    /// With them, the patch and Winograd products in AVX-512 registers where the CPU has
+    /// AVX-512F ([`crate::direct_conv::Lanes`]).
+    pub avx512: bool,
     /// Run softmax and layer norm over the last axis by dynamo's AVX2 row kernels
     /// ([`crate::direct_rows`]) instead of tract's (where the CPU has AVX2 and FMA).
     pub direct_rows: bool,
@@ -75,6 +78,7 @@ impl LoadOptions {
             helper_spin_us: cfg.helper_spin_us,
             direct_convolutions: cfg.direct_convolutions,
             winograd: cfg.winograd,
+            avx512: cfg.avx512,
             direct_rows: cfg.direct_rows,
         }
     }
@@ -87,6 +91,7 @@ impl Default for LoadOptions {
             helper_spin_us: DEFAULT_HELPER_SPIN_US,
             direct_convolutions: true,
             winograd: true,
+            avx512: true,
             direct_rows: true,
         }
     }
@@ -259,8 +264,12 @@ impl OnnxModel {
             .into_decluttered()
             .map_err(|e| startup(path, format!("simplification failed: {e}")))?;
         let direct = if options.direct_convolutions {
-            crate::direct_conv::substitute_direct_convolutions(&mut typed, options.winograd)
-                .map_err(|e| startup(path, format!("direct convolutions: {e}")))?
+            crate::direct_conv::substitute_direct_convolutions(
+                &mut typed,
+                options.winograd,
+                crate::direct_conv::Lanes::detect(options.avx512),
+            )
+            .map_err(|e| startup(path, format!("direct convolutions: {e}")))?
         } else {
             Substitution::default()
         };

@@ -15,7 +15,7 @@
 //! convolution by output row.
 
 use super::team::{parallel_for, SharedOut};
-use super::{block_rows, SEGMENT_PX};
+use super::{block_rows, Lanes, SEGMENT_PX};
 
 /// The shape of one 3x3 convolution: NCHW, batch 1, stride 1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -101,7 +101,7 @@ impl Conv3x3 {
         if !g.supported() || oihw.len() != g.c_out * g.c_in * 9 || bias.len() != g.c_out {
             return None;
         }
-        let rows = block_rows(g.c_out);
+        let rows = block_rows(g.c_out, Lanes::Avx2);
         let mut packed = vec![0.0; oihw.len()];
         for block in 0..g.c_out / rows {
             for c in 0..g.c_in {
@@ -285,7 +285,7 @@ pub(super) mod tests {
         terms: usize,
         make: impl Fn(&[f32], &[f32]) -> Option<K>,
         run: impl Fn(&K, &[f32], &mut [f32], &mut [f32]),
-    ) {
+    ) -> Vec<f32> {
         let input = pseudo_random(g.c_in * g.h_in * g.w_in, 1);
         let weights = pseudo_random(g.c_out * g.c_in * 9, 2);
         let bias = pseudo_random(g.c_out, 3);
@@ -293,7 +293,7 @@ pub(super) mod tests {
         reference(&input, &g, &weights, &bias, relu, &mut expected);
         let conv = make(&weights, &bias).expect("a supported shape");
         if !super::super::cpu_supported() {
-            return;
+            return expected;
         }
         let mut scratch = vec![f32::NAN; g.scratch_len()];
         let mut out = vec![f32::NAN; expected.len()];
@@ -302,6 +302,7 @@ pub(super) mod tests {
         assert_same_on_a_team(&out, &format!("{g:?}"), |split| {
             run(&conv, &input, &mut scratch, split)
         });
+        out
     }
 
     fn check(g: Conv3x3Geometry, relu: bool) {

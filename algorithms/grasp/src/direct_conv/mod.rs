@@ -60,21 +60,53 @@ pub fn cpu_supported() -> bool {
     }
 }
 
-/// Output channels per block: the largest of 6, 4, 2, 1 that divides `c_out` (6 and 4 give 12
-/// and 8 accumulators of two registers each).
-fn block_rows(c_out: usize) -> usize {
-    [6, 4, 2, 1]
-        .into_iter()
+/// How wide the patch and Winograd kernels' matrix products run: a panel's 16 pixels or tiles
+/// as two 8-lane AVX2 registers, or as one 16-lane AVX-512F register. The sums and their order
+/// are the same, so the outputs are the same bits either way (tests); AVX-512 does each panel
+/// row's multiply-adds in half the instructions and keeps more output channels in registers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Lanes {
+    /// Two `__m256` per panel row.
+    Avx2,
+    /// One `__m512` per panel row.
+    Avx512,
+}
+
+impl Lanes {
+    /// AVX-512 where `allow_avx512` and this CPU has AVX-512F, else AVX2.
+    pub fn detect(allow_avx512: bool) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if allow_avx512 && std::arch::is_x86_feature_detected!("avx512f") {
+            return Lanes::Avx512;
+        }
+        let _ = allow_avx512;
+        Lanes::Avx2
+    }
+}
+
+/// Output channels per block: the largest of 6, 4, 2, 1 that divides `c_out` for AVX2 (6 and 4
+/// give 12 and 8 accumulators of two registers each), of 16, 12, 8, 6, 4, 2, 1 for AVX-512
+/// (up to 16 accumulators of one register: enough independent sums to keep both FMA pipes
+/// busy, with the other 16 registers free).
+fn block_rows(c_out: usize, lanes: Lanes) -> usize {
+    let choices: &[usize] = match lanes {
+        Lanes::Avx2 => &[6, 4, 2, 1],
+        Lanes::Avx512 => &[16, 12, 8, 6, 4, 2, 1],
+    };
+    choices
+        .iter()
+        .copied()
         .find(|r| c_out.is_multiple_of(*r))
         .unwrap_or(1)
 }
 
 /// `acc[r] += w[k R + r] * panel[k][0..16]` for every `k < depth`: the product at the heart of
-/// the patch and Winograd kernels (a panel of 16 pixels or tiles, `R x 2` eight-lane
-/// accumulators, one weight broadcast per output channel).
+/// the patch and Winograd kernels (a panel of 16 pixels or tiles, `R` output channels, one
+/// weight broadcast per output channel), at the width `lanes`.
 ///
 /// # Safety
-/// AVX2 and FMA; `panel` holds `depth x 16` floats and `w` `depth x R`.
+/// AVX2 and FMA, and AVX-512F where `lanes` says so; `panel` holds `depth x 16` floats and `w`
+/// `depth x R`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -83,8 +115,12 @@ unsafe fn panel_product<const R: usize>(
     panel: *const f32,
     w: *const f32,
     depth: usize,
+    lanes: Lanes,
 ) {
     use std::arch::x86_64::*;
+    if lanes == Lanes::Avx512 {
+        return panel_product_avx512(acc, panel, w, depth);
+    }
     for k in 0..depth {
         let lo = _mm256_loadu_ps(panel.add(k * SEGMENT_PX));
         let hi = _mm256_loadu_ps(panel.add(k * SEGMENT_PX + 8));
@@ -94,6 +130,40 @@ unsafe fn panel_product<const R: usize>(
             lanes[0] = _mm256_fmadd_ps(w, lo, lanes[0]);
             lanes[1] = _mm256_fmadd_ps(w, hi, lanes[1]);
         }
+    }
+}
+
+/// [`panel_product`] with each accumulator pair as one 16-lane register: the same
+/// multiply-add per lane in the same order.
+///
+/// # Safety
+/// AVX-512F; as [`panel_product`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn panel_product_avx512<const R: usize>(
+    acc: &mut [[std::arch::x86_64::__m256; 2]; R],
+    panel: *const f32,
+    w: *const f32,
+    depth: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut wide: [__m512; R] = std::array::from_fn(|r| {
+        let lo = _mm512_castpd256_pd512(_mm256_castps_pd(acc[r][0]));
+        _mm512_castpd_ps(_mm512_insertf64x4::<1>(lo, _mm256_castps_pd(acc[r][1])))
+    });
+    for k in 0..depth {
+        let v = _mm512_loadu_ps(panel.add(k * SEGMENT_PX));
+        let w_k = w.add(k * R);
+        for (r, lanes) in wide.iter_mut().enumerate() {
+            *lanes = _mm512_fmadd_ps(_mm512_set1_ps(*w_k.add(r)), v, *lanes);
+        }
+    }
+    for (pair, lanes) in acc.iter_mut().zip(wide) {
+        let as_pd = _mm512_castps_pd(lanes);
+        *pair = [
+            _mm512_castps512_ps256(lanes),
+            _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(as_pd)),
+        ];
     }
 }
 
@@ -294,10 +364,11 @@ pub struct Substitution {
 ///
 /// `winograd`: stride-1 3x3 convolutions of the shapes [`winograd::supported`] takes
 /// run as Winograd's F(2x2, 3x3) (2.25x fewer multiplications, a few more float roundings);
-/// otherwise by [`conv3x3`].
+/// otherwise by [`conv3x3`]. `lanes`: the width of the patch and Winograd kernels' products.
 pub fn substitute_direct_convolutions(
     model: &mut TypedModel,
     winograd: bool,
+    lanes: Lanes,
 ) -> TractResult<Substitution> {
     let mut done = Substitution::default();
     if !cpu_supported() {
@@ -307,7 +378,7 @@ pub fn substitute_direct_convolutions(
         let node = model.node(id);
         // The op, and the last node of the chain it replaces (the convolution or its bias).
         let found = if let Some(conv) = node.op_as::<Conv>() {
-            direct_op_for(model, node, conv, winograd)?.map(|op| (op, id))
+            direct_op_for(model, node, conv, winograd, lanes)?.map(|op| (op, id))
         } else if let Some(einsum) = node.op_as::<EinSum>() {
             let Some(conv) = one_by_one(model, node, einsum)? else {
                 continue;
@@ -328,7 +399,7 @@ pub fn substitute_direct_convolutions(
                 done.replaced.push((name, "DirectHead".into()));
                 continue;
             }
-            Patchify::new(conv.geometry, &conv.weights, &conv.bias, false)
+            Patchify::new(conv.geometry, &conv.weights, &conv.bias, false, lanes)
                 .map(|k| (DirectConv::new(DirectKernel::Patchify(k)), conv.last))
         } else {
             None
@@ -472,6 +543,7 @@ fn direct_op_for(
     node: &TypedNode,
     conv: &Conv,
     winograd: bool,
+    lanes: Lanes,
 ) -> TractResult<Option<DirectConv>> {
     let spec = &conv.pool_spec;
     if conv.q_params.is_some()
@@ -536,7 +608,7 @@ fn direct_op_for(
                 dilation: dilations[0],
             };
             if winograd && winograd::supported(&g) {
-                Winograd3x3::new(g, weights, &bias, false).map(DirectKernel::Winograd3x3)
+                Winograd3x3::new(g, weights, &bias, false, lanes).map(DirectKernel::Winograd3x3)
             } else {
                 Conv3x3::new(g, weights, &bias, false).map(DirectKernel::Conv3x3)
             }
@@ -553,7 +625,7 @@ fn direct_op_for(
                 w_in,
                 factor: kh,
             };
-            Patchify::new(g, weights, &bias, false).map(DirectKernel::Patchify)
+            Patchify::new(g, weights, &bias, false, lanes).map(DirectKernel::Patchify)
         } else {
             None
         };
@@ -582,6 +654,27 @@ pub(crate) mod tests {
                 .all(|(a, b)| a.to_bits() == b.to_bits()),
             "{what}: the team's output differs"
         );
+    }
+
+    /// The product widths this CPU runs: AVX2, and AVX-512 where it has AVX-512F.
+    pub fn lanes_here() -> Vec<super::Lanes> {
+        let mut lanes = vec![super::Lanes::Avx2];
+        if super::Lanes::detect(true) == super::Lanes::Avx512 {
+            lanes.push(super::Lanes::Avx512);
+        }
+        lanes
+    }
+
+    /// One kernel's outputs at every width of [`lanes_here`], the same bits.
+    pub fn assert_same_widths(outputs: &[Vec<f32>], what: &str) {
+        for out in &outputs[1..] {
+            assert!(
+                out.iter()
+                    .zip(&outputs[0])
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{what}: AVX-512 and AVX2 outputs differ"
+            );
+        }
     }
 
     /// Every output within float rounding of a sum of `terms` products of values in [-0.5, 0.5).

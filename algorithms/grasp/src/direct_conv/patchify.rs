@@ -15,7 +15,7 @@
 //! [`PANELS_PER_TASK`], each thread gathering into its own scratch.
 
 use super::team::{parallel_for, SharedOut};
-use super::{block_rows, with_panel_scratch, SEGMENT_PX};
+use super::{block_rows, with_panel_scratch, Lanes, SEGMENT_PX};
 
 /// Panels per task of the team (64 pixels: a few microseconds of work on the models' shapes).
 pub const PANELS_PER_TASK: usize = 4;
@@ -79,8 +79,10 @@ impl PatchGeometry {
 pub struct Patchify {
     /// The shape.
     pub geometry: PatchGeometry,
-    /// Output channels per block (6, 4, 2 or 1).
+    /// Output channels per block ([`block_rows`]).
     pub rows: usize,
+    /// The products' width.
+    pub lanes: Lanes,
     /// `[block][k][row in block]`.
     packed: Vec<f32>,
     /// One per output channel.
@@ -91,15 +93,21 @@ pub struct Patchify {
 
 impl Patchify {
     /// The convolution of `geometry` with weights `[c_out][c_in][f][f]` and one bias per output
-    /// channel; `None` when the shape is not [`PatchGeometry::supported`] or the lengths do
-    /// not match it.
-    pub fn new(geometry: PatchGeometry, oihw: &[f32], bias: &[f32], relu: bool) -> Option<Self> {
+    /// channel, its products at width `lanes`; `None` when the shape is not
+    /// [`PatchGeometry::supported`] or the lengths do not match it.
+    pub fn new(
+        geometry: PatchGeometry,
+        oihw: &[f32],
+        bias: &[f32],
+        relu: bool,
+        lanes: Lanes,
+    ) -> Option<Self> {
         let g = geometry;
         let k = g.k();
         if !g.supported() || oihw.len() != g.c_out * k || bias.len() != g.c_out {
             return None;
         }
-        let rows = block_rows(g.c_out);
+        let rows = block_rows(g.c_out, lanes);
         let mut packed = vec![0.0; oihw.len()];
         for block in 0..g.c_out / rows {
             for kk in 0..k {
@@ -111,6 +119,7 @@ impl Patchify {
         Some(Self {
             geometry: g,
             rows,
+            lanes,
             packed,
             bias: bias.to_vec(),
             relu,
@@ -127,7 +136,7 @@ impl Patchify {
         assert!(super::cpu_supported(), "the CPU lacks AVX2 or FMA");
         let panels = g.n() / SEGMENT_PX;
         let output = SharedOut::new(out);
-        let (w, b, relu) = (&self.packed[..], &self.bias[..], self.relu);
+        let (w, b, relu, lanes) = (&self.packed[..], &self.bias[..], self.relu, self.lanes);
         parallel_for(panels.div_ceil(PANELS_PER_TASK), &|task| {
             let first = task * PANELS_PER_TASK;
             with_panel_scratch(g.scratch_len(), |scratch| {
@@ -138,11 +147,15 @@ impl Patchify {
                     // above and `new` admitted only whole 16-pixel panels, which is all the
                     // kernel assumes; each task writes only its own panels' pixels.
                     unsafe {
+                        let args = (&*scratch, g, panel, w, b, relu, lanes, output);
                         match self.rows {
-                            6 => kernel::<6>(scratch, g, panel, w, b, relu, output),
-                            4 => kernel::<4>(scratch, g, panel, w, b, relu, output),
-                            2 => kernel::<2>(scratch, g, panel, w, b, relu, output),
-                            _ => kernel::<1>(scratch, g, panel, w, b, relu, output),
+                            16 => kernel::<16>(args),
+                            12 => kernel::<12>(args),
+                            8 => kernel::<8>(args),
+                            6 => kernel::<6>(args),
+                            4 => kernel::<4>(args),
+                            2 => kernel::<2>(args),
+                            _ => kernel::<1>(args),
                         }
                     }
                 }
@@ -260,14 +273,18 @@ unsafe fn deal4x8(src: *const f32, rows: &mut [f32], at: usize) {
 /// and the pixels are whole panels; no other thread writes this panel's pixels meanwhile.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::type_complexity)] // the arguments as one tuple: one line per block size
 unsafe fn kernel<const R: usize>(
-    buffer: &[f32],
-    g: &PatchGeometry,
-    panel: usize,
-    packed: &[f32],
-    bias: &[f32],
-    relu: bool,
-    out: SharedOut,
+    (buffer, g, panel, packed, bias, relu, lanes, out): (
+        &[f32],
+        &PatchGeometry,
+        usize,
+        &[f32],
+        &[f32],
+        bool,
+        Lanes,
+        SharedOut,
+    ),
 ) {
     use std::arch::x86_64::*;
     let (k, n) = (g.k(), g.n());
@@ -282,7 +299,7 @@ unsafe fn kernel<const R: usize>(
                 let b = _mm256_set1_ps(bias[block * R + r]);
                 *lanes = [b, b];
             }
-            super::panel_product(&mut acc, p, w_block, k);
+            super::panel_product(&mut acc, p, w_block, k, lanes);
             for (r, lanes) in acc.iter().enumerate() {
                 let (lo, hi) = if relu {
                     (_mm256_max_ps(lanes[0], zero), _mm256_max_ps(lanes[1], zero))
@@ -328,7 +345,9 @@ pub fn reference(
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{assert_close, assert_same_on_a_team, pseudo_random};
+    use super::super::tests::{
+        assert_close, assert_same_on_a_team, assert_same_widths, lanes_here, pseudo_random,
+    };
     use super::*;
 
     fn check(g: PatchGeometry, relu: bool) {
@@ -337,15 +356,21 @@ mod tests {
         let bias = pseudo_random(g.c_out, 6);
         let mut expected = vec![0.0; g.c_out * g.n()];
         reference(&input, &g, &weights, &bias, relu, &mut expected);
-        let conv = Patchify::new(g, &weights, &bias, relu).expect("a supported shape");
         if !super::super::cpu_supported() {
             return;
         }
-        let mut out = vec![f32::NAN; expected.len()];
-        conv.run(&input, &mut out);
-        assert_close(&out, &expected, g.k(), &format!("{g:?}"));
-        // Split over a team of three: the same values, bit for bit.
-        assert_same_on_a_team(&out, &format!("{g:?}"), |split| conv.run(&input, split));
+        let mut outputs = vec![];
+        for lanes in lanes_here() {
+            let conv = Patchify::new(g, &weights, &bias, relu, lanes).expect("a supported shape");
+            let mut out = vec![f32::NAN; expected.len()];
+            conv.run(&input, &mut out);
+            let what = format!("{g:?} {lanes:?} rows {}", conv.rows);
+            assert_close(&out, &expected, g.k(), &what);
+            // Split over a team of three: the same values, bit for bit.
+            assert_same_on_a_team(&out, &what, |split| conv.run(&input, split));
+            outputs.push(out);
+        }
+        assert_same_widths(&outputs, &format!("{g:?}"));
     }
 
     #[test]
@@ -357,6 +382,8 @@ mod tests {
             (48, 64, 16, 1, false),
             (3, 5, 24, 3, true),
             (2, 2, 8, 2, false),
+            (3, 24, 16, 2, true),
+            (5, 8, 16, 1, false),
         ] {
             check(
                 PatchGeometry {
@@ -388,6 +415,6 @@ mod tests {
             factor: 2,
         };
         assert!(!partial_patch.supported() && !partial_panel.supported());
-        assert!(Patchify::new(partial_panel, &[0.0; 16], &[0.0; 4], false).is_none());
+        assert!(Patchify::new(partial_panel, &[0.0; 16], &[0.0; 4], false, Lanes::Avx2).is_none());
     }
 }

@@ -33,7 +33,7 @@
 
 use super::conv3x3::{pad_input, Conv3x3Geometry};
 use super::team::{parallel_for, SharedOut};
-use super::{block_rows, with_panel_scratch, SEGMENT_PX};
+use super::{block_rows, with_panel_scratch, Lanes, SEGMENT_PX};
 
 /// Positions of the 4x4 transformed tile.
 const XI: usize = 16;
@@ -111,8 +111,10 @@ impl PanelTiles {
 pub struct Winograd3x3 {
     /// The shape.
     pub geometry: Conv3x3Geometry,
-    /// Output channels per block (6, 4, 2 or 1).
+    /// Output channels per block ([`block_rows`]).
     pub rows: usize,
+    /// The products' width.
+    pub lanes: Lanes,
     /// `U`, `[xi][block][c_in][row in block]`.
     packed: Vec<f32>,
     /// One per output channel.
@@ -123,13 +125,20 @@ pub struct Winograd3x3 {
 
 impl Winograd3x3 {
     /// The convolution of `geometry` with weights `[c_out][c_in][3][3]` and one bias per
-    /// output channel; `None` where [`supported`] is not or the lengths do not match.
-    pub fn new(geometry: Conv3x3Geometry, oihw: &[f32], bias: &[f32], relu: bool) -> Option<Self> {
+    /// output channel, its products at width `lanes`; `None` where [`supported`] is not or the
+    /// lengths do not match.
+    pub fn new(
+        geometry: Conv3x3Geometry,
+        oihw: &[f32],
+        bias: &[f32],
+        relu: bool,
+        lanes: Lanes,
+    ) -> Option<Self> {
         let g = geometry;
         if !supported(&g) || oihw.len() != g.c_out * g.c_in * 9 || bias.len() != g.c_out {
             return None;
         }
-        let rows = block_rows(g.c_out);
+        let rows = block_rows(g.c_out, lanes);
         let mut packed = vec![0.0; XI * g.c_out * g.c_in];
         for o in 0..g.c_out {
             for c in 0..g.c_in {
@@ -154,6 +163,7 @@ impl Winograd3x3 {
         Some(Self {
             geometry: g,
             rows,
+            lanes,
             packed,
             bias: bias.to_vec(),
             relu,
@@ -197,11 +207,15 @@ impl Winograd3x3 {
                             transform_input_gathered(padded, g, &origins, v)
                         }
                     }
+                    let args = (&*v, &self.packed[..], g, self.lanes, &mut *m);
                     match self.rows {
-                        6 => multiply::<6>(v, &self.packed, g, m),
-                        4 => multiply::<4>(v, &self.packed, g, m),
-                        2 => multiply::<2>(v, &self.packed, g, m),
-                        _ => multiply::<1>(v, &self.packed, g, m),
+                        16 => multiply::<16>(args),
+                        12 => multiply::<12>(args),
+                        8 => multiply::<8>(args),
+                        6 => multiply::<6>(args),
+                        4 => multiply::<4>(args),
+                        2 => multiply::<2>(args),
+                        _ => multiply::<1>(args),
                     }
                     transform_output(m, g, &self.bias, self.relu, &tiles, output);
                 }
@@ -368,7 +382,9 @@ unsafe fn transform_input_gathered(
 /// AVX2 and FMA; `v`, `packed` and `m` have the lengths [`Winograd3x3`] gives them.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn multiply<const R: usize>(v: &[f32], packed: &[f32], g: &Conv3x3Geometry, m: &mut [f32]) {
+unsafe fn multiply<const R: usize>(
+    (v, packed, g, lanes, m): (&[f32], &[f32], &Conv3x3Geometry, Lanes, &mut [f32]),
+) {
     use std::arch::x86_64::*;
     let (c_in, c_out) = (g.c_in, g.c_out);
     let blocks = c_out / R;
@@ -378,7 +394,7 @@ unsafe fn multiply<const R: usize>(v: &[f32], packed: &[f32], g: &Conv3x3Geometr
         for block in 0..blocks {
             let u_block = packed.as_ptr().add((xi * blocks + block) * c_in * R);
             let mut acc = [[zero; 2]; R];
-            super::panel_product(&mut acc, v_xi, u_block, c_in);
+            super::panel_product(&mut acc, v_xi, u_block, c_in, lanes);
             for (r, lanes) in acc.iter().enumerate() {
                 let at = m
                     .as_mut_ptr()
@@ -472,17 +488,22 @@ unsafe fn transform_output(
 #[cfg(test)]
 mod tests {
     use super::super::conv3x3::tests::check_3x3;
+    use super::super::tests::{assert_same_widths, lanes_here};
     use super::*;
 
     fn check(g: Conv3x3Geometry, relu: bool) {
         // The transforms' sums of up to 4 and 9 terms add their rounding to each product's.
-        check_3x3(
-            g,
-            relu,
-            g.c_in * 9 * 4,
-            |w, b| Winograd3x3::new(g, w, b, relu),
-            |k, x, scratch, out| k.run(x, scratch, out),
-        );
+        let mut outputs = vec![];
+        for lanes in lanes_here() {
+            outputs.push(check_3x3(
+                g,
+                relu,
+                g.c_in * 9 * 4,
+                |w, b| Winograd3x3::new(g, w, b, relu, lanes),
+                |k, x, scratch, out| k.run(x, scratch, out),
+            ));
+        }
+        assert_same_widths(&outputs, &format!("{g:?}"));
     }
 
     fn geometry(c_in: usize, c_out: usize, h: usize, w: usize, pad: usize) -> Conv3x3Geometry {
@@ -563,7 +584,9 @@ mod tests {
         let odd_phase_rows = dilated(4, 8, 14, 16, 2);
         for g in [odd_rows, part_panel, odd_phase_rows] {
             assert!(!supported(&g), "{g:?}");
-            assert!(Winograd3x3::new(g, &vec![0.0; 8 * 4 * 9], &[0.0; 8], false).is_none());
+            assert!(
+                Winograd3x3::new(g, &vec![0.0; 8 * 4 * 9], &[0.0; 8], false, Lanes::Avx2).is_none()
+            );
         }
     }
 }

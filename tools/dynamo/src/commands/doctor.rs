@@ -124,20 +124,31 @@ fn idle_states_check(cfg: &dynamo_rt_config::Config, needs_rt: bool) -> Check {
 fn convolution_kernels_check(cfg: &dynamo_rt_config::Config) -> Check {
     let cpu = dynamo_grasp::direct_conv::cpu_supported();
     let (asked, winograd) = (cfg.infer.direct_convolutions, cfg.infer.winograd);
-    let runs = match (cpu && asked, winograd) {
-        (true, true) => "direct kernels, Winograd F(2x2, 3x3) for the 3x3",
-        (true, false) => "direct kernels",
-        (false, _) => "tract's im2col and matmul",
+    let wide = dynamo_grasp::direct_conv::Lanes::detect(cfg.infer.avx512)
+        == dynamo_grasp::direct_conv::Lanes::Avx512;
+    let mut runs = match (cpu && asked, winograd) {
+        (true, true) => "direct kernels, Winograd F(2x2, 3x3) for the 3x3".to_string(),
+        (true, false) => "direct kernels".to_string(),
+        (false, _) => "tract's im2col and matmul".to_string(),
     };
+    if cpu && asked {
+        runs += if wide {
+            ", products in AVX-512 registers"
+        } else {
+            ", products in AVX2 registers"
+        };
+    }
     Check {
-        what: "inference convolutions (infer.direct_convolutions, infer.winograd)".into(),
+        what: "inference convolutions (infer.direct_convolutions, infer.winograd, infer.avx512)"
+            .into(),
         found: format!(
-            "CPU {}; direct_convolutions = {asked}, winograd = {winograd}: {runs}",
-            if cpu {
-                "has AVX2 and FMA"
-            } else {
-                "lacks AVX2 or FMA (or is not x86-64)"
+            "CPU {}; direct_convolutions = {asked}, winograd = {winograd}, avx512 = {}: {runs}",
+            match (cpu, dynamo_grasp::direct_conv::Lanes::detect(true)) {
+                (true, dynamo_grasp::direct_conv::Lanes::Avx512) => "has AVX2, FMA and AVX-512F",
+                (true, _) => "has AVX2 and FMA",
+                (false, _) => "lacks AVX2 or FMA (or is not x86-64)",
             },
+            cfg.infer.avx512,
         ),
         status: if cpu && asked { "ok" } else { "warn" },
         hint: "on x86-64 with AVX2 and FMA, infer.direct_convolutions = true and infer.winograd = \
