@@ -23,7 +23,7 @@
 //! thread's [`super::team`].
 
 use super::team::{parallel_for, SharedOut};
-use super::with_panel_scratch;
+use super::{with_panel_scratch, Lanes};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::Slice;
@@ -76,17 +76,20 @@ pub struct Head {
     bias: Vec<f32>,
     /// The sigmoid it computes.
     pub sigmoid: SigmoidFit,
+    /// Its registers' width.
+    pub lanes: Lanes,
 }
 
 impl Head {
     /// The head of `geometry` with 1x1 weights `[64][c_in]`, 64 biases and tract's sigmoid
-    /// `sigmoid`; `None` where the shape is not [`HeadGeometry::supported`] or the lengths do
-    /// not match it.
+    /// `sigmoid`, in registers of `lanes`; `None` where the shape is not
+    /// [`HeadGeometry::supported`] or the lengths do not match it.
     pub fn new(
         geometry: HeadGeometry,
         oi: &[f32],
         bias: &[f32],
         sigmoid: SigmoidFit,
+        lanes: Lanes,
     ) -> Option<Self> {
         let g = geometry;
         let channels = BLOCK * BLOCK;
@@ -104,6 +107,7 @@ impl Head {
             packed,
             bias: bias.to_vec(),
             sigmoid,
+            lanes,
         })
     }
 
@@ -137,7 +141,10 @@ impl Head {
                 // SAFETY: the CPU has AVX2 and FMA (asserted), the lengths are asserted above
                 // and each task writes only output rows 8 y .. 8 y + 7.
                 unsafe {
-                    feature_row(self, row, mask, y, output)
+                    match self.lanes {
+                        Lanes::Avx512 => feature_row_avx512(self, row, mask, y, output),
+                        Lanes::Avx2 => feature_row(self, row, mask, y, output),
+                    }
                 }
             })
         });
@@ -173,6 +180,83 @@ unsafe fn feature_row(head: &Head, row: &[f32], mask: &[f32], y: usize, out: Sha
             let at = (BLOCK * y + i) * w_out + BLOCK * x;
             let masked = _mm256_mul_ps(sigmoid(*lanes, head.sigmoid), _mm256_loadu_ps(m.add(at)));
             _mm256_storeu_ps(o.add(at), masked);
+        }
+    }
+}
+
+/// [`feature_row`] in 16-lane registers: four per feature pixel (channels `16 q ..`, output
+/// rows `8 y + 2 q` and `8 y + 2 q + 1`), four pixels at a time so that each weight vector
+/// loaded serves four; the same multiply-adds and sigmoid per lane.
+///
+/// # Safety
+/// AVX-512F; as [`feature_row`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn feature_row_avx512(head: &Head, row: &[f32], mask: &[f32], y: usize, out: SharedOut) {
+    let w = head.geometry.w;
+    let mut x = 0;
+    while x + 4 <= w {
+        pixels_avx512::<4>(head, row, mask, y, x, out);
+        x += 4;
+    }
+    while x < w {
+        pixels_avx512::<1>(head, row, mask, y, x, out);
+        x += 1;
+    }
+}
+
+/// Feature pixels `x0 .. x0 + P` of row `y` for [`feature_row_avx512`].
+///
+/// # Safety
+/// AVX-512F; as [`feature_row`], and `x0 + P <= w`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn pixels_avx512<const P: usize>(
+    head: &Head,
+    row: &[f32],
+    mask: &[f32],
+    y: usize,
+    x0: usize,
+    out: SharedOut,
+) {
+    use std::arch::x86_64::*;
+    const VECTORS: usize = BLOCK * BLOCK / 16;
+    let g = &head.geometry;
+    let (c_in, w_out) = (g.c_in, g.w_out());
+    let (f, wts, m, o) = (row.as_ptr(), head.packed.as_ptr(), mask.as_ptr(), out.ptr());
+    let bias: [__m512; VECTORS] =
+        std::array::from_fn(|q| _mm512_loadu_ps(head.bias.as_ptr().add(16 * q)));
+    let mut acc = [bias; P];
+    for c in 0..c_in {
+        let w_c = wts.add(c * BLOCK * BLOCK);
+        let weights: [__m512; VECTORS] = std::array::from_fn(|q| _mm512_loadu_ps(w_c.add(16 * q)));
+        for (p, pixel) in acc.iter_mut().enumerate() {
+            let value = _mm512_set1_ps(*f.add((x0 + p) * c_in + c));
+            for (lanes, weight) in pixel.iter_mut().zip(&weights) {
+                *lanes = _mm512_fmadd_ps(*weight, value, *lanes);
+            }
+        }
+    }
+    for (p, pixel) in acc.iter().enumerate() {
+        for (q, lanes) in pixel.iter().enumerate() {
+            // Lanes 0..8 are output row 8 y + 2 q, lanes 8..16 the row below.
+            let upper = (BLOCK * y + 2 * q) * w_out + BLOCK * (x0 + p);
+            let lower = upper + w_out;
+            let below = _mm512_castpd_ps(_mm512_insertf64x4::<1>(
+                _mm512_castpd256_pd512(_mm256_castps_pd(_mm256_loadu_ps(m.add(upper)))),
+                _mm256_castps_pd(_mm256_loadu_ps(m.add(lower))),
+            ));
+            let masked =
+                _mm512_castps_pd(_mm512_mul_ps(sigmoid_avx512(*lanes, head.sigmoid), below));
+            _mm256_storeu_ps(
+                o.add(upper),
+                _mm256_castpd_ps(_mm512_castpd512_pd256(masked)),
+            );
+            _mm256_storeu_ps(
+                o.add(lower),
+                _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(masked)),
+            );
         }
     }
 }
@@ -272,6 +356,37 @@ pub unsafe fn sigmoid(x: std::arch::x86_64::__m256, fit: SigmoidFit) -> std::arc
         q = _mm256_fmadd_ps(q, x2, _mm256_set1_ps(*b));
     }
     _mm256_add_ps(_mm256_div_ps(num, q), _mm256_set1_ps(0.5))
+}
+
+/// [`sigmoid`] on 16 lanes: the same operations per lane.
+///
+/// # Safety
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn sigmoid_avx512(
+    x: std::arch::x86_64::__m512,
+    fit: SigmoidFit,
+) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    const CLAMP: f32 = 14.5;
+    let (alpha, beta) = fit.coefficients();
+    let x = _mm512_min_ps(
+        _mm512_max_ps(x, _mm512_set1_ps(-CLAMP)),
+        _mm512_set1_ps(CLAMP),
+    );
+    let x2 = _mm512_mul_ps(x, x);
+    let mut p = _mm512_set1_ps(alpha[0]);
+    for a in &alpha[1..] {
+        p = _mm512_fmadd_ps(p, x2, _mm512_set1_ps(*a));
+    }
+    let num = _mm512_mul_ps(x, p);
+    let mut q = _mm512_set1_ps(beta[0]);
+    for b in &beta[1..] {
+        q = _mm512_fmadd_ps(q, x2, _mm512_set1_ps(*b));
+    }
+    _mm512_add_ps(_mm512_div_ps(num, q), _mm512_set1_ps(0.5))
 }
 
 /// The fused head as a node of tract's plan: inputs the features `[1, c_in, h, w]` and the
@@ -380,7 +495,11 @@ pub(super) struct HeadFold {
 /// DepthToSpace to 8x8 blocks (checked on an index tensor, whatever tract's decomposition)
 /// into a product with a `[1, 1, 8 h, 8 w]` mask; the mask taken from the tensor a channel
 /// slice reads it from. `None` where the graph is anything else.
-pub(super) fn fold(model: &TypedModel, conv: &super::OneByOne) -> TractResult<Option<HeadFold>> {
+pub(super) fn fold(
+    model: &TypedModel,
+    conv: &super::OneByOne,
+    lanes: Lanes,
+) -> TractResult<Option<HeadFold>> {
     let pg = &conv.geometry;
     let Some(fit) = SigmoidFit::of_tract() else {
         return Ok(None);
@@ -444,7 +563,7 @@ pub(super) fn fold(model: &TypedModel, conv: &super::OneByOne) -> TractResult<Op
         mask_tensor_channels: channels,
         mask_channel: channel,
     };
-    let Some(head) = Head::new(geometry, &conv.weights, &conv.bias, fit) else {
+    let Some(head) = Head::new(geometry, &conv.weights, &conv.bias, fit, lanes) else {
         return Ok(None);
     };
     let features = model.node(conv.first).inputs[0];
@@ -491,7 +610,7 @@ fn is_depth_to_space(ops: &[AxisOp], channels: usize, h: usize, w: usize) -> Tra
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{assert_same_on_a_team, pseudo_random};
+    use super::super::tests::{assert_same_on_a_team, lanes_here, pseudo_random};
     use super::*;
 
     /// The definition, as tract's plan computes it: the patch kernel's sum order, tract's
@@ -550,20 +669,22 @@ mod tests {
             return;
         }
         let fit = SigmoidFit::of_tract().expect("tract runs one of the two sigmoid kernels here");
-        let head = Head::new(g, &oi, &bias, fit).expect("a supported shape");
         let expected = reference(&g, &features, &mask_tensor, &oi, &bias);
-        let mut out = vec![f32::NAN; plane];
-        head.run(&features, &mask_tensor, &mut out);
-        for (i, (a, b)) in out.iter().zip(&expected).enumerate() {
-            assert_eq!(
-                a.to_bits(),
-                b.to_bits(),
-                "{g:?}: pixel {i}: {a} against {b}"
-            );
+        for lanes in lanes_here() {
+            let head = Head::new(g, &oi, &bias, fit, lanes).expect("a supported shape");
+            let mut out = vec![f32::NAN; plane];
+            head.run(&features, &mask_tensor, &mut out);
+            for (i, (a, b)) in out.iter().zip(&expected).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "{g:?} {lanes:?}: pixel {i}: {a} against {b}"
+                );
+            }
+            assert_same_on_a_team(&out, &format!("{g:?} {lanes:?}"), |split| {
+                head.run(&features, &mask_tensor, split)
+            });
         }
-        assert_same_on_a_team(&out, &format!("{g:?}"), |split| {
-            head.run(&features, &mask_tensor, split)
-        });
     }
 
     #[test]
@@ -645,7 +766,7 @@ mod tests {
             mask_channel: 4,
         };
         assert!(
-            Head::new(g, &[0.0; 256], &[0.0; 64], SigmoidFit::Fma).is_none(),
+            Head::new(g, &[0.0; 256], &[0.0; 64], SigmoidFit::Fma, Lanes::Avx2).is_none(),
             "mask channel out of range"
         );
         let g = HeadGeometry {
@@ -653,13 +774,13 @@ mod tests {
             ..g
         };
         assert!(
-            Head::new(g, &[0.0; 255], &[0.0; 64], SigmoidFit::Fma).is_none(),
+            Head::new(g, &[0.0; 255], &[0.0; 64], SigmoidFit::Fma, Lanes::Avx2).is_none(),
             "weights"
         );
         assert!(
-            Head::new(g, &[0.0; 256], &[0.0; 63], SigmoidFit::Fma).is_none(),
+            Head::new(g, &[0.0; 256], &[0.0; 63], SigmoidFit::Fma, Lanes::Avx2).is_none(),
             "biases"
         );
-        assert!(Head::new(g, &[0.0; 256], &[0.0; 64], SigmoidFit::Fma).is_some());
+        assert!(Head::new(g, &[0.0; 256], &[0.0; 64], SigmoidFit::Fma, Lanes::Avx2).is_some());
     }
 }

@@ -383,7 +383,7 @@ pub fn substitute_direct_convolutions(
             let Some(conv) = one_by_one(model, node, einsum)? else {
                 continue;
             };
-            if let Some(fold) = head::fold(model, &conv)? {
+            if let Some(fold) = head::fold(model, &conv, lanes)? {
                 let name = node.name.clone();
                 let mut patch = TypedModelPatch::new(format!("direct head {name}"));
                 let inputs = [
