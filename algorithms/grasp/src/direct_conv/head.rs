@@ -107,7 +107,7 @@ impl Head {
             packed,
             bias: bias.to_vec(),
             sigmoid,
-            lanes,
+            lanes: lanes.on_this_cpu(),
         })
     }
 
@@ -138,8 +138,9 @@ impl Head {
                     }
                 }
                 #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has AVX2 and FMA (asserted), the lengths are asserted above
-                // and each task writes only output rows 8 y .. 8 y + 7.
+                // SAFETY: the CPU has AVX2 and FMA (asserted) and AVX-512F where `lanes` says so
+                // (`new` took `on_this_cpu`); the lengths are asserted above and each task
+                // writes only output rows 8 y .. 8 y + 7.
                 unsafe {
                     match self.lanes {
                         Lanes::Avx512 => feature_row_avx512(self, row, mask, y, output),

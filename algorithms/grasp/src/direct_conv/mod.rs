@@ -82,6 +82,12 @@ impl Lanes {
         let _ = allow_avx512;
         Lanes::Avx2
     }
+
+    /// `self` where this CPU runs it, else AVX2: what a kernel built for `self` may run (the
+    /// kernels' constructors take it, so no kernel can run AVX-512 on a CPU without it).
+    pub fn on_this_cpu(self) -> Self {
+        Lanes::detect(self == Lanes::Avx512)
+    }
 }
 
 /// Output channels per block: the largest of 6, 4, 2, 1 that divides `c_out` for AVX2 (6 and 4

@@ -107,6 +107,7 @@ impl Patchify {
         if !g.supported() || oihw.len() != g.c_out * k || bias.len() != g.c_out {
             return None;
         }
+        let lanes = lanes.on_this_cpu();
         let rows = block_rows(g.c_out, lanes);
         let mut packed = vec![0.0; oihw.len()];
         for block in 0..g.c_out / rows {
@@ -143,9 +144,10 @@ impl Patchify {
                 for panel in first..(first + PANELS_PER_TASK).min(panels) {
                     gather_panel(input, g, panel, scratch);
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked
-                    // above and `new` admitted only whole 16-pixel panels, which is all the
-                    // kernel assumes; each task writes only its own panels' pixels.
+                    // SAFETY: the CPU has AVX2 and FMA (asserted), and AVX-512F where `lanes`
+                    // says so (`new` took `on_this_cpu`); the lengths are checked above and
+                    // `new` admitted only whole 16-pixel panels, which is all the kernel
+                    // assumes; each task writes only its own panels' pixels.
                     unsafe {
                         let args = (&*scratch, g, panel, w, b, relu, lanes, output);
                         match self.rows {

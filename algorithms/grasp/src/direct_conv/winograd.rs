@@ -138,6 +138,7 @@ impl Winograd3x3 {
         if !supported(&g) || oihw.len() != g.c_out * g.c_in * 9 || bias.len() != g.c_out {
             return None;
         }
+        let lanes = lanes.on_this_cpu();
         let rows = block_rows(g.c_out, lanes);
         let mut packed = vec![0.0; XI * g.c_out * g.c_in];
         for o in 0..g.c_out {
@@ -194,16 +195,31 @@ impl Winograd3x3 {
             with_panel_scratch(self.panel_scratch_len(), |buffer| {
                 let (v, m) = buffer.split_at_mut(XI * xi_stride(g.c_in));
                 #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has AVX2 and FMA (asserted); the lengths are checked above,
-                // `new` admitted only shapes `supported` takes, and each task writes only its
-                // own tiles' output pixels.
+                // SAFETY: the CPU has AVX2 and FMA (asserted), and AVX-512F where `lanes` says
+                // so (`new` took `on_this_cpu`); the lengths are checked above, `new` admitted
+                // only shapes `supported` takes, and each task writes only its own tiles'
+                // output pixels.
                 unsafe {
-                    match tiles {
-                        PanelTiles::Row {
-                            tile_row,
-                            first_tile,
-                        } => transform_input_row(padded, g, tile_row, first_tile, v),
-                        PanelTiles::Scattered(origins) => {
+                    let wide = self.lanes == Lanes::Avx512;
+                    match (tiles, wide) {
+                        (
+                            PanelTiles::Row {
+                                tile_row,
+                                first_tile,
+                            },
+                            true,
+                        ) => transform_input_row_avx512(padded, g, tile_row, first_tile, v),
+                        (
+                            PanelTiles::Row {
+                                tile_row,
+                                first_tile,
+                            },
+                            false,
+                        ) => transform_input_row(padded, g, tile_row, first_tile, v),
+                        (PanelTiles::Scattered(origins), true) => {
+                            transform_input_gathered_avx512(padded, g, &origins, v)
+                        }
+                        (PanelTiles::Scattered(origins), false) => {
                             transform_input_gathered(padded, g, &origins, v)
                         }
                     }
@@ -217,7 +233,11 @@ impl Winograd3x3 {
                         2 => multiply::<2>(args),
                         _ => multiply::<1>(args),
                     }
-                    transform_output(m, g, &self.bias, self.relu, &tiles, output);
+                    if wide {
+                        transform_output_avx512(m, g, &self.bias, self.relu, &tiles, output);
+                    } else {
+                        transform_output(m, g, &self.bias, self.relu, &tiles, output);
+                    }
                 }
             })
         });
@@ -478,6 +498,191 @@ unsafe fn transform_output(
                             *at = lefts[lane];
                             *at.add(d) = rights[lane];
                         }
+                    }
+                }
+            }
+        }
+    }
+}
+
+// The transforms in 16-lane registers (AVX-512F): one register holds a panel's 16 tiles where
+// the AVX2 forms above take two halves of 8; each lane does the same additions in the same
+// order, so the results are the same bits.
+
+/// [`store_transformed`] for all 16 tiles at once.
+///
+/// # Safety
+/// AVX-512F; as [`store_transformed`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_transformed_avx512(
+    u: &[[std::arch::x86_64::__m512; 4]; 4],
+    c_in: usize,
+    c: usize,
+    v: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    #[allow(clippy::needless_range_loop)] // j indexes the inner arrays of all four rows
+    for j in 0..4 {
+        let rows = [
+            _mm512_sub_ps(u[0][j], u[2][j]),
+            _mm512_add_ps(u[1][j], u[2][j]),
+            _mm512_sub_ps(u[2][j], u[1][j]),
+            _mm512_sub_ps(u[1][j], u[3][j]),
+        ];
+        for (a, value) in rows.into_iter().enumerate() {
+            let xi = a * 4 + j;
+            _mm512_storeu_ps(v.add(xi * xi_stride(c_in) + c * SEGMENT_PX), value);
+        }
+    }
+}
+
+/// [`row_times_b`] on 16 lanes.
+///
+/// # Safety
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn row_times_b_avx512(
+    [d0, d1, d2, d3]: [std::arch::x86_64::__m512; 4],
+) -> [std::arch::x86_64::__m512; 4] {
+    use std::arch::x86_64::*;
+    [
+        _mm512_sub_ps(d0, d2),
+        _mm512_add_ps(d1, d2),
+        _mm512_sub_ps(d2, d1),
+        _mm512_sub_ps(d1, d3),
+    ]
+}
+
+/// [`transform_input_row`] in 16-lane registers: each padded row's 34 columns as two pairs of
+/// loads, de-interleaved by one permutation each.
+///
+/// # Safety
+/// AVX-512F; as [`transform_input_row`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input_row_avx512(
+    padded: &[f32],
+    g: &Conv3x3Geometry,
+    tile_row: usize,
+    first_tile: usize,
+    v: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let (hp, wp, c_in) = (g.h_padded(), g.w_padded(), g.c_in);
+    let (src, dst) = (padded.as_ptr(), v.as_mut_ptr());
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    for c in 0..c_in {
+        let mut u = [[_mm512_setzero_ps(); 4]; 4];
+        for (i, ui) in u.iter_mut().enumerate() {
+            // Columns 2 first_tile .. + 33 of padded row 2 tile_row + i, as in the AVX2 form.
+            let row = src.add((c * hp + 2 * tile_row + i) * wp + 2 * first_tile);
+            let (a, b) = (_mm512_loadu_ps(row), _mm512_loadu_ps(row.add(16)));
+            let (a2, b2) = (_mm512_loadu_ps(row.add(2)), _mm512_loadu_ps(row.add(18)));
+            *ui = row_times_b_avx512([
+                _mm512_permutex2var_ps(a, even, b),
+                _mm512_permutex2var_ps(a, odd, b),
+                _mm512_permutex2var_ps(a2, even, b2),
+                _mm512_permutex2var_ps(a2, odd, b2),
+            ]);
+        }
+        store_transformed_avx512(&u, c_in, c, dst);
+    }
+}
+
+/// [`transform_input_gathered`] in 16-lane gathers.
+///
+/// # Safety
+/// AVX-512F; as [`transform_input_gathered`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input_gathered_avx512(
+    padded: &[f32],
+    g: &Conv3x3Geometry,
+    origins: &[(usize, usize); SEGMENT_PX],
+    v: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let (hp, wp, c_in, d) = (g.h_padded(), g.w_padded(), g.c_in, g.dilation);
+    let (src, dst) = (padded.as_ptr(), v.as_mut_ptr());
+    let mut at = [0i32; SEGMENT_PX];
+    for (offset, (y, x)) in at.iter_mut().zip(origins) {
+        *offset = (y * wp + x) as i32;
+    }
+    let offsets = _mm512_loadu_si512(at.as_ptr().cast());
+    for c in 0..c_in {
+        let plane = src.add(c * hp * wp);
+        let mut u = [[_mm512_setzero_ps(); 4]; 4];
+        for (i, ui) in u.iter_mut().enumerate() {
+            let row = plane.add(i * d * wp);
+            let at = |k: usize| _mm512_i32gather_ps::<4>(offsets, row.add(k * d));
+            *ui = row_times_b_avx512([at(0), at(1), at(2), at(3)]);
+        }
+        store_transformed_avx512(&u, c_in, c, dst);
+    }
+}
+
+/// [`transform_output`] in 16-lane registers.
+///
+/// # Safety
+/// AVX-512F; as [`transform_output`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_output_avx512(
+    m: &[f32],
+    g: &Conv3x3Geometry,
+    bias: &[f32],
+    relu: bool,
+    tiles: &PanelTiles,
+    out: SharedOut,
+) {
+    use std::arch::x86_64::*;
+    let (c_out, ho, wo, d) = (g.c_out, g.h_out(), g.w_out(), g.dilation);
+    let zero = _mm512_setzero_ps();
+    let output = out.ptr();
+    // Pixel 2 lane is `left`, 2 lane + 1 `right`: lanes 0..8 into the first 16 pixels.
+    let first = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let second = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    for (o, &bias_o) in bias.iter().enumerate().take(c_out) {
+        let b = _mm512_set1_ps(bias_o);
+        let at =
+            |xi: usize| _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride(c_out) + o * SEGMENT_PX));
+        let mut t = [[zero; 4]; 2];
+        let [t0, t1] = &mut t;
+        for (col, (t0c, t1c)) in t0.iter_mut().zip(t1.iter_mut()).enumerate() {
+            let (m0, m1, m2, m3) = (at(col), at(4 + col), at(8 + col), at(12 + col));
+            *t0c = _mm512_add_ps(_mm512_add_ps(m0, m1), m2);
+            *t1c = _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3);
+        }
+        let plane = output.add(o * ho * wo);
+        for (p, tp) in t.iter().enumerate() {
+            let mut left = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(tp[0], tp[1]), tp[2]), b);
+            let mut right = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(tp[1], tp[2]), tp[3]), b);
+            if relu {
+                left = _mm512_max_ps(left, zero);
+                right = _mm512_max_ps(right, zero);
+            }
+            match *tiles {
+                PanelTiles::Row {
+                    tile_row,
+                    first_tile,
+                } => {
+                    let row = plane.add((2 * tile_row + p) * wo + 2 * first_tile);
+                    _mm512_storeu_ps(row, _mm512_permutex2var_ps(left, first, right));
+                    _mm512_storeu_ps(row.add(16), _mm512_permutex2var_ps(left, second, right));
+                }
+                PanelTiles::Scattered(origins) => {
+                    let (mut lefts, mut rights) = ([0.0f32; 16], [0.0f32; 16]);
+                    _mm512_storeu_ps(lefts.as_mut_ptr(), left);
+                    _mm512_storeu_ps(rights.as_mut_ptr(), right);
+                    for (lane, &(y, x)) in origins.iter().enumerate() {
+                        let at = plane.add((y + p * d) * wo + x);
+                        *at = lefts[lane];
+                        *at.add(d) = rights[lane];
                     }
                 }
             }
