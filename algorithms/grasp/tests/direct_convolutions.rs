@@ -206,3 +206,53 @@ fn the_direct_row_kernels_give_tracts_maps_on_the_linformer_reference() {
     println!("Linformer: largest difference to tract's row ops {worst:e}");
     assert!(worst <= 1e-4, "maps differ by {worst}");
 }
+
+#[test]
+fn the_direct_deconvolutions_give_tracts_maps_on_the_linformer_reference() {
+    // The reference model's decoder: three transposed 3x3 stride-2 convolutions, 1 -> 64 and
+    // 64 -> 32 with batch norm and ReLU, 32 -> 1 (by the narrow path): all three the kernel's.
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/reference/dynamo_grasp_linformer.onnx");
+    let load = |direct_convolutions| {
+        let options = LoadOptions {
+            direct_convolutions,
+            ..LoadOptions::default()
+        };
+        OnnxModel::load_with(&path, &options).expect("the reference model loads")
+    };
+    let (mut ours, mut theirs) = (load(true), load(false));
+    let replaced = &ours.direct_convolutions().replaced;
+    println!("Linformer: {replaced:?}");
+    if cpu_supported() {
+        let deconvs: Vec<&str> = replaced
+            .iter()
+            .filter(|(_, k)| k == "DirectDeconv3x3s2")
+            .map(|(n, _)| n.as_str())
+            .collect();
+        assert_eq!(deconvs.len(), 3, "{replaced:?}");
+        assert!(
+            deconvs.iter().all(|n| n.starts_with("/decoder/decoder.")),
+            "{deconvs:?}"
+        );
+        assert_eq!(ours.direct_convolutions().relu_folded, 2, "{replaced:?}");
+    } else {
+        assert!(replaced.is_empty());
+    }
+    let t = crop_like_tensor();
+    let (mut a, mut b) = (
+        boxed_zeroed::<AffordanceMaps>(),
+        boxed_zeroed::<AffordanceMaps>(),
+    );
+    ours.run(&t, &mut a).expect("runs");
+    theirs.run(&t, &mut b).expect("runs");
+    let worst = a.maps[..GRID_CELLS]
+        .iter()
+        .zip(&b.maps[..GRID_CELLS])
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    println!("Linformer: largest difference to tract's deconvolutions {worst:e}");
+    assert!(worst <= 1e-4, "maps differ by {worst}");
+    let spread = a.maps[..GRID_CELLS].iter().fold(0.0f32, |m, v| m.max(*v))
+        - a.maps[..GRID_CELLS].iter().fold(1.0f32, |m, v| m.min(*v));
+    assert!(spread > 1e-3, "flat affordance map");
+}

@@ -23,23 +23,26 @@
 //! the plan, and every convolution neither kernel takes, stay tract's. Where asked, the
 //! stride-1 3x3 convolutions whose outputs (each dilation phase's) tile into 2x2 tiles and
 //! 16-tile panels run as Winograd's F(2x2, 3x3) instead ([`winograd`]: 2.25x fewer
-//! multiplications). Every kernel
+//! multiplications), and the Linformer reference's transposed 3x3 stride-2 convolutions (with
+//! their batch norm) by [`deconv`]'s four phase products. Every kernel
 //! splits its rows or panels over this thread's [`team`] (the caller and `threads - 1`
 //! helpers; none by default). Sums run in another
 //! order than tract's, so outputs differ from tract's plan by float rounding (the tests bound it
 //! against each kernel's definition and against tract on the shipped model).
 
 pub mod conv3x3;
+pub mod deconv;
 pub mod head;
 pub mod patchify;
 pub mod team;
 pub mod winograd;
 
 use conv3x3::{Conv3x3, Conv3x3Geometry};
+use deconv::Deconv3x3s2;
 use patchify::{PatchGeometry, Patchify};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::cnn::{Conv, PaddingSpec};
+use tract_onnx::tract_core::ops::cnn::{Conv, Deconv, KernelFormat, PaddingSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use winograd::Winograd3x3;
@@ -183,6 +186,8 @@ pub enum DirectKernel {
     Winograd3x3(Winograd3x3),
     /// Kernel = stride, no padding.
     Patchify(Patchify),
+    /// The transposed 3x3 stride-2 convolution that doubles the resolution ([`deconv`]).
+    Deconv(Deconv3x3s2),
 }
 
 /// One convolution of tract's plan run by a direct kernel.
@@ -211,6 +216,10 @@ impl DirectConv {
                 let g = &k.geometry;
                 ([g.c_in, g.h_in, g.w_in], [g.c_out, g.h_out(), g.w_out()])
             }
+            DirectKernel::Deconv(k) => {
+                let g = &k.geometry;
+                ([g.c_in, g.h_in, g.w_in], [g.c_out, g.h_out(), g.w_out()])
+            }
         };
         Self {
             kernel,
@@ -225,6 +234,7 @@ impl DirectConv {
             DirectKernel::Conv3x3(k) => k.relu,
             DirectKernel::Winograd3x3(k) => k.relu,
             DirectKernel::Patchify(k) => k.relu,
+            DirectKernel::Deconv(k) => k.relu,
         }
     }
 
@@ -233,6 +243,7 @@ impl DirectConv {
             DirectKernel::Conv3x3(k) => k.relu = relu,
             DirectKernel::Winograd3x3(k) => k.relu = relu,
             DirectKernel::Patchify(k) => k.relu = relu,
+            DirectKernel::Deconv(k) => k.relu = relu,
         }
     }
 }
@@ -243,6 +254,7 @@ impl Op for DirectConv {
             DirectKernel::Conv3x3(_) => "DirectConv3x3".into(),
             DirectKernel::Winograd3x3(_) => "DirectWinograd3x3".into(),
             DirectKernel::Patchify(_) => "DirectPatchify".into(),
+            DirectKernel::Deconv(_) => "DirectDeconv3x3s2".into(),
         }
     }
 
@@ -290,6 +302,9 @@ impl EvalOp for DirectConv {
                     with_scratch(k.geometry.scratch_len(), |scratch| k.run(x, scratch, out))
                 }
                 DirectKernel::Patchify(k) => k.run(x, out),
+                DirectKernel::Deconv(k) => {
+                    with_scratch(k.geometry.scratch_len(), |scratch| k.run(x, scratch, out))
+                }
             }
         }
         Ok(tvec!(output.into_tvalue()))
@@ -382,9 +397,12 @@ pub fn substitute_direct_convolutions(
     }
     for id in model.eval_order()? {
         let node = model.node(id);
-        // The op, and the last node of the chain it replaces (the convolution or its bias).
+        // The op, and the nodes of the chain it replaces after the first (its bias, its
+        // batch norm), the last of them last.
         let found = if let Some(conv) = node.op_as::<Conv>() {
-            direct_op_for(model, node, conv, winograd, lanes)?.map(|op| (op, id))
+            direct_op_for(model, node, conv, winograd, lanes)?.map(|op| (op, vec![]))
+        } else if let Some(deconv) = node.op_as::<Deconv>() {
+            direct_op_for_deconv(model, node, deconv, lanes)?
         } else if let Some(einsum) = node.op_as::<EinSum>() {
             let Some(conv) = one_by_one(model, node, einsum)? else {
                 continue;
@@ -405,14 +423,20 @@ pub fn substitute_direct_convolutions(
                 done.replaced.push((name, "DirectHead".into()));
                 continue;
             }
-            Patchify::new(conv.geometry, &conv.weights, &conv.bias, false, lanes)
-                .map(|k| (DirectConv::new(DirectKernel::Patchify(k)), conv.last))
+            let bias_node = (conv.last != id).then_some(conv.last);
+            Patchify::new(conv.geometry, &conv.weights, &conv.bias, false, lanes).map(|k| {
+                (
+                    DirectConv::new(DirectKernel::Patchify(k)),
+                    bias_node.into_iter().collect(),
+                )
+            })
         } else {
             None
         };
-        let Some((mut op, last)) = found else {
+        let Some((mut op, chain)) = found else {
             continue;
         };
+        let last = chain.last().copied().unwrap_or(id);
         let name = node.name.clone();
         let relu = relu_reading(model, last)?;
         op.set_relu(relu.is_some());
@@ -422,10 +446,7 @@ pub fn substitute_direct_convolutions(
         let wire = patch.wire_node(format!("{name}.direct"), op, &[x])?[0];
         let end = relu.unwrap_or(last);
         patch.shunt_outside(model, OutletId::new(end, 0), wire)?;
-        for absorbed in [Some(id), (last != id).then_some(last), relu]
-            .into_iter()
-            .flatten()
-        {
+        for absorbed in std::iter::once(id).chain(chain).chain(relu) {
             patch.obliterate(absorbed)?;
         }
         done.relu_folded += relu.is_some() as usize;
@@ -541,6 +562,86 @@ fn one_by_one(
         first: node.id,
         last,
     }))
+}
+
+/// The doubling step ([`deconv`]) for one `Deconv` node (kernel 3x3, stride 2, padding 1,
+/// output padding 1, one group, constant weights and bias), with the batch norm's `Mul` and
+/// `Add` of `[1, c_out, 1, 1]` constants after it folded in where they follow; and those nodes.
+fn direct_op_for_deconv(
+    model: &TypedModel,
+    node: &TypedNode,
+    deconv: &Deconv,
+    lanes: Lanes,
+) -> TractResult<Option<(DirectConv, Vec<usize>)>> {
+    let spec = &deconv.pool_spec;
+    let ones = |v: &[usize], n: usize| v.len() == 2 && v.iter().all(|&x| x == n);
+    let padded_by_one = matches!(&spec.padding,
+        PaddingSpec::Explicit(before, after) if ones(before, 1) && ones(after, 1));
+    if deconv.group != 1
+        || deconv.kernel_format != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || spec.kernel_shape.as_slice() != [3, 3]
+        || !ones(&spec.strides(), 2)
+        || !ones(&spec.dilations(), 1)
+        || !ones(&deconv.adjustments, 1)
+        || !padded_by_one
+        || node.inputs.len() != 3
+    {
+        return Ok(None);
+    }
+    let x = model.outlet_fact(node.inputs[0])?;
+    let Some(&[1, c_in, h_in, w_in]) = x.shape.as_concrete() else {
+        return Ok(None);
+    };
+    let (Some(kernel), Some(bias)) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    ) else {
+        return Ok(None);
+    };
+    let c_out = spec.output_channels;
+    if x.datum_type != f32::datum_type()
+        || c_in != spec.input_channels
+        || kernel.datum_type() != f32::datum_type()
+        || bias.datum_type() != f32::datum_type()
+        || kernel.shape() != [c_out, c_in, 3, 3]
+    {
+        return Ok(None);
+    }
+    let bias: Vec<f32> = match bias.try_as_plain_ram()?.as_slice::<f32>()? {
+        [b] => vec![*b; c_out],
+        b if b.len() == c_out => b.to_vec(),
+        _ => return Ok(None),
+    };
+    let g = deconv::DeconvGeometry {
+        c_in,
+        c_out,
+        h_in,
+        w_in,
+    };
+    let kernel = kernel.try_as_plain_ram()?;
+    let Some(mut step) = deconv::Deconv3x3s2::new(g, kernel.as_slice::<f32>()?, &bias, lanes)
+    else {
+        return Ok(None);
+    };
+    // The batch norm tract leaves as `x * slope + inter`, per channel.
+    let per_channel = |t: &Arc<Tensor>| -> TractResult<Option<Vec<f32>>> {
+        if t.shape() != [1, c_out, 1, 1] {
+            return Ok(None);
+        }
+        Ok(Some(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()))
+    };
+    let mut chain = vec![];
+    if let Some((mul, slope)) = sole_reader_with_const(model, node.id, "Mul")? {
+        if let Some((add, inter)) = sole_reader_with_const(model, mul, "Add")? {
+            if let (Some(scale), Some(shift)) = (per_channel(&slope)?, per_channel(&inter)?) {
+                if step.set_affine(&scale, &shift) {
+                    chain = vec![mul, add];
+                }
+            }
+        }
+    }
+    Ok(Some((DirectConv::new(DirectKernel::Deconv(step)), chain)))
 }
 
 /// The direct op for one `Conv` node, or `None` where neither kernel takes it.
