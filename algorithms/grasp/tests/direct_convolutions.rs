@@ -167,18 +167,45 @@ fn two_threads_give_one_threads_maps_bit_for_bit() {
     }
 }
 
+/// The Linformer reference loaded with `options`.
+fn linformer(options: LoadOptions) -> OnnxModel {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models/reference/dynamo_grasp_linformer.onnx");
+    OnnxModel::load_with(&path, &options).expect("the reference model loads")
+}
+
+/// The largest difference between the affordance maps of `a` and `b` on the crop-like tensor.
+fn largest_difference(a: &mut OnnxModel, b: &mut OnnxModel) -> f32 {
+    let t = crop_like_tensor();
+    let (mut ours, mut theirs) = (
+        boxed_zeroed::<AffordanceMaps>(),
+        boxed_zeroed::<AffordanceMaps>(),
+    );
+    a.run(&t, &mut ours).expect("runs");
+    b.run(&t, &mut theirs).expect("runs");
+    let spread = ours.maps[..GRID_CELLS]
+        .iter()
+        .fold(0.0f32, |m, v| m.max(*v))
+        - ours.maps[..GRID_CELLS]
+            .iter()
+            .fold(1.0f32, |m, v| m.min(*v));
+    assert!(spread > 1e-3, "flat affordance map");
+    ours.maps[..GRID_CELLS]
+        .iter()
+        .zip(&theirs.maps[..GRID_CELLS])
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
+}
+
 #[test]
 fn the_direct_row_kernels_give_tracts_maps_on_the_linformer_reference() {
     // The reference model's attention (12 softmax nodes over rows of 64 scores) and its 27
     // layer norms.
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../models/reference/dynamo_grasp_linformer.onnx");
     let load = |direct_rows| {
-        let options = LoadOptions {
+        linformer(LoadOptions {
             direct_rows,
             ..LoadOptions::default()
-        };
-        OnnxModel::load_with(&path, &options).expect("the reference model loads")
+        })
     };
     let (mut ours, mut theirs) = (load(true), load(false));
     assert_eq!(theirs.direct_row_ops(), RowOps::default());
@@ -191,18 +218,7 @@ fn the_direct_row_kernels_give_tracts_maps_on_the_linformer_reference() {
         RowOps::default()
     };
     assert_eq!(ours.direct_row_ops(), expected);
-    let t = crop_like_tensor();
-    let (mut a, mut b) = (
-        boxed_zeroed::<AffordanceMaps>(),
-        boxed_zeroed::<AffordanceMaps>(),
-    );
-    ours.run(&t, &mut a).expect("runs");
-    theirs.run(&t, &mut b).expect("runs");
-    let worst = a.maps[..GRID_CELLS]
-        .iter()
-        .zip(&b.maps[..GRID_CELLS])
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0f32, f32::max);
+    let worst = largest_difference(&mut ours, &mut theirs);
     println!("Linformer: largest difference to tract's row ops {worst:e}");
     assert!(worst <= 1e-4, "maps differ by {worst}");
 }
@@ -211,14 +227,11 @@ fn the_direct_row_kernels_give_tracts_maps_on_the_linformer_reference() {
 fn the_direct_deconvolutions_give_tracts_maps_on_the_linformer_reference() {
     // The reference model's decoder: three transposed 3x3 stride-2 convolutions, 1 -> 64 and
     // 64 -> 32 with batch norm and ReLU, 32 -> 1 (by the narrow path): all three the kernel's.
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../models/reference/dynamo_grasp_linformer.onnx");
     let load = |direct_convolutions| {
-        let options = LoadOptions {
+        linformer(LoadOptions {
             direct_convolutions,
             ..LoadOptions::default()
-        };
-        OnnxModel::load_with(&path, &options).expect("the reference model loads")
+        })
     };
     let (mut ours, mut theirs) = (load(true), load(false));
     let replaced = &ours.direct_convolutions().replaced;
@@ -238,21 +251,7 @@ fn the_direct_deconvolutions_give_tracts_maps_on_the_linformer_reference() {
     } else {
         assert!(replaced.is_empty());
     }
-    let t = crop_like_tensor();
-    let (mut a, mut b) = (
-        boxed_zeroed::<AffordanceMaps>(),
-        boxed_zeroed::<AffordanceMaps>(),
-    );
-    ours.run(&t, &mut a).expect("runs");
-    theirs.run(&t, &mut b).expect("runs");
-    let worst = a.maps[..GRID_CELLS]
-        .iter()
-        .zip(&b.maps[..GRID_CELLS])
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0f32, f32::max);
+    let worst = largest_difference(&mut ours, &mut theirs);
     println!("Linformer: largest difference to tract's deconvolutions {worst:e}");
     assert!(worst <= 1e-4, "maps differ by {worst}");
-    let spread = a.maps[..GRID_CELLS].iter().fold(0.0f32, |m, v| m.max(*v))
-        - a.maps[..GRID_CELLS].iter().fold(1.0f32, |m, v| m.min(*v));
-    assert!(spread > 1e-3, "flat affordance map");
 }

@@ -42,7 +42,7 @@ use deconv::Deconv3x3s2;
 use patchify::{PatchGeometry, Patchify};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::cnn::{Conv, Deconv, KernelFormat, PaddingSpec};
+use tract_onnx::tract_core::ops::cnn::{Conv, Deconv, KernelFormat, PaddingSpec, PoolSpec};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 use winograd::Winograd3x3;
@@ -564,6 +564,62 @@ fn one_by_one(
     }))
 }
 
+/// The input shape and constant weights of a convolution node (`Conv` or `Deconv`): an f32
+/// `[1, c_in, h_in, w_in]` input with `c_in` the spec's, a constant f32 kernel `[c_out, c_in,
+/// kh, kw]`, and a constant bias of one value or one per output channel (expanded).
+struct NodeWeights {
+    c_in: usize,
+    h_in: usize,
+    w_in: usize,
+    c_out: usize,
+    kernel: Arc<Tensor>,
+    bias: Vec<f32>,
+}
+
+/// [`NodeWeights`] of `node` (inputs: data, kernel, bias), or `None` where it has others.
+fn node_weights(
+    model: &TypedModel,
+    node: &TypedNode,
+    spec: &PoolSpec,
+) -> TractResult<Option<NodeWeights>> {
+    if node.inputs.len() != 3 || spec.kernel_shape.len() != 2 {
+        return Ok(None);
+    }
+    let x = model.outlet_fact(node.inputs[0])?;
+    let Some(&[1, c_in, h_in, w_in]) = x.shape.as_concrete() else {
+        return Ok(None);
+    };
+    let (Some(kernel), Some(bias)) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    ) else {
+        return Ok(None);
+    };
+    let c_out = spec.output_channels;
+    let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
+    if x.datum_type != f32::datum_type()
+        || c_in != spec.input_channels
+        || kernel.datum_type() != f32::datum_type()
+        || bias.datum_type() != f32::datum_type()
+        || kernel.shape() != [c_out, c_in, kh, kw]
+    {
+        return Ok(None);
+    }
+    let bias: Vec<f32> = match bias.try_as_plain_ram()?.as_slice::<f32>()? {
+        [b] => vec![*b; c_out],
+        b if b.len() == c_out => b.to_vec(),
+        _ => return Ok(None),
+    };
+    Ok(Some(NodeWeights {
+        c_in,
+        h_in,
+        w_in,
+        c_out,
+        kernel,
+        bias,
+    }))
+}
+
 /// The doubling step ([`deconv`]) for one `Deconv` node (kernel 3x3, stride 2, padding 1,
 /// output padding 1, one group, constant weights and bias), with the batch norm's `Mul` and
 /// `Add` of `[1, c_out, 1, 1]` constants after it folded in where they follow; and those nodes.
@@ -585,33 +641,19 @@ fn direct_op_for_deconv(
         || !ones(&spec.dilations(), 1)
         || !ones(&deconv.adjustments, 1)
         || !padded_by_one
-        || node.inputs.len() != 3
     {
         return Ok(None);
     }
-    let x = model.outlet_fact(node.inputs[0])?;
-    let Some(&[1, c_in, h_in, w_in]) = x.shape.as_concrete() else {
+    let Some(NodeWeights {
+        c_in,
+        h_in,
+        w_in,
+        c_out,
+        kernel,
+        bias,
+    }) = node_weights(model, node, spec)?
+    else {
         return Ok(None);
-    };
-    let (Some(kernel), Some(bias)) = (
-        model.outlet_fact(node.inputs[1])?.konst.clone(),
-        model.outlet_fact(node.inputs[2])?.konst.clone(),
-    ) else {
-        return Ok(None);
-    };
-    let c_out = spec.output_channels;
-    if x.datum_type != f32::datum_type()
-        || c_in != spec.input_channels
-        || kernel.datum_type() != f32::datum_type()
-        || bias.datum_type() != f32::datum_type()
-        || kernel.shape() != [c_out, c_in, 3, 3]
-    {
-        return Ok(None);
-    }
-    let bias: Vec<f32> = match bias.try_as_plain_ram()?.as_slice::<f32>()? {
-        [b] => vec![*b; c_out],
-        b if b.len() == c_out => b.to_vec(),
-        _ => return Ok(None),
     };
     let g = deconv::DeconvGeometry {
         c_in,
@@ -653,43 +695,23 @@ fn direct_op_for(
     lanes: Lanes,
 ) -> TractResult<Option<DirectConv>> {
     let spec = &conv.pool_spec;
-    if conv.q_params.is_some()
-        || conv.group != 1
-        || spec.data_format != DataFormat::NCHW
-        || spec.kernel_shape.len() != 2
-        || node.inputs.len() != 3
-    {
+    if conv.q_params.is_some() || conv.group != 1 || spec.data_format != DataFormat::NCHW {
         return Ok(None);
     }
-    let x = model.outlet_fact(node.inputs[0])?;
-    let Some(&[1, c_in, h_in, w_in]) = x.shape.as_concrete() else {
+    let Some(NodeWeights {
+        c_in,
+        h_in,
+        w_in,
+        c_out,
+        kernel,
+        bias,
+    }) = node_weights(model, node, spec)?
+    else {
         return Ok(None);
     };
-    if x.datum_type != f32::datum_type() || c_in != spec.input_channels {
-        return Ok(None);
-    }
-    let (Some(kernel), Some(bias)) = (
-        model.outlet_fact(node.inputs[1])?.konst.clone(),
-        model.outlet_fact(node.inputs[2])?.konst.clone(),
-    ) else {
-        return Ok(None);
-    };
-    let c_out = spec.output_channels;
     let (kh, kw) = (spec.kernel_shape[0], spec.kernel_shape[1]);
-    if kernel.datum_type() != f32::datum_type()
-        || bias.datum_type() != f32::datum_type()
-        || kernel.shape() != [c_out, c_in, kh, kw]
-    {
-        return Ok(None);
-    }
     let kernel = kernel.try_as_plain_ram()?;
     let weights = kernel.as_slice::<f32>()?;
-    let bias = bias.try_as_plain_ram()?;
-    let bias: Vec<f32> = match bias.as_slice::<f32>()? {
-        [b] => vec![*b; c_out],
-        b if b.len() == c_out => b.to_vec(),
-        _ => return Ok(None),
-    };
     let (strides, dilations) = (spec.strides(), spec.dilations());
     let pads = match &spec.padding {
         PaddingSpec::Valid => Some(([0, 0], [0, 0])),
