@@ -379,9 +379,10 @@ pub struct Substitution {
 }
 
 /// Replace every `Conv` node of a decluttered model that a direct kernel takes (module docs),
-/// and every 1x1 convolution tract has already turned into an `EinSum` (`NIHW,OI->NOHW`, its
-/// bias `Add` folded in too); a model with none, or a CPU without AVX2 and FMA, is left as it
-/// is.
+/// every `Deconv` that [`deconv`] takes (with the batch norm after it), and every 1x1
+/// convolution tract has already turned into an `EinSum` (`NIHW,OI->NOHW`, its bias `Add`
+/// folded in too), the models' affordance head with its sigmoid, DepthToSpace and mask as one
+/// [`head`] node; a model with none, or a CPU without AVX2 and FMA, is left as it is.
 ///
 /// `winograd`: stride-1 3x3 convolutions of the shapes [`winograd::supported`] takes
 /// run as Winograd's F(2x2, 3x3) (2.25x fewer multiplications, a few more float roundings);
