@@ -4,7 +4,7 @@
 //! 1. multiply the map by the target mask;
 //! 2. if its maximum is below `argmax_below` (0.7): the argmax cell (first in row-major order)
 //!    is the only candidate;
-//! 3. else DBSCAN (eps 1.5 px, min_samples 5, [`dbscan`]) over the cells scoring at least
+//! 3. else DBSCAN (eps 1.5 px, min_samples 5, [`crate::dbscan`]) over the cells scoring at least
 //!    `threshold` (0.9); noise is ignored; clusters are ranked by mean score (ties: the earlier
 //!    cluster), and each cluster's grasp cell is its mean coordinate, truncated to integers as
 //!    the original's `astype(np.int16)` does;
@@ -32,8 +32,8 @@ use dynamo_rt_config::{ClusterConfig, Scorer as ScorerKind, Selection};
 /// ranks 32 before its reach filter).
 pub const BEST_FIRST_PICKS: usize = 64;
 
-/// The selection a map of the scorer with wire code `scorer` ([`AffordanceMaps::scorer`])
-/// gets: `cluster.seal_selection` for the seal scorer, the DYNAMO-GRASP clusters otherwise.
+/// The selection a map of the scorer with wire code `scorer`
+/// ([`dynamo_contract::AffordanceMaps::scorer`]) gets: `cluster.seal_selection` for the seal scorer, the DYNAMO-GRASP clusters otherwise.
 pub fn selection_for(cfg: &ClusterConfig, scorer: u32) -> Selection {
     if scorer == scorer_code(ScorerKind::Seal) {
         cfg.seal_selection
@@ -160,7 +160,7 @@ impl Selector {
         &self.picks
     }
 
-    /// DBSCAN labels of the last run (per cell; see [`dbscan`] for the codes).
+    /// DBSCAN labels of the last run (per cell; see [`crate::dbscan`] for the codes).
     pub fn labels(&self) -> &[i32] {
         &self.dbscan.labels
     }

@@ -15,9 +15,13 @@
 //! 1. The input is copied into a buffer with one zero row below and one zero column right.
 //! 2. For every input row `t`, phase row `a` and 16 input columns: for `b = 0` and `b = 1`, the
 //!    phase's `c_in x taps` input rows of 16 values are copied into one panel, and the
-//!    [`super::panel_product`] of the other kernels sums them into every output channel.
+//!    `panel_product` of the other kernels sums them into every output channel.
 //! 3. Bias, the batch norm's scale and shift and the ReLU are applied, and the two phases'
 //!    16 values interleaved into 32 adjacent output pixels of row `2t + a`.
+//!
+//! A step with fewer output channels than a block of 4 (the Linformer's last, 32 -> 1) skips
+//! the panel copy, which would cost as much as its few sums: each output channel reads the
+//! padded rows in place (`narrow_row`).
 //!
 //! Panels are independent: they are split over this thread's [`super::team`].
 
@@ -77,7 +81,7 @@ impl DeconvGeometry {
 pub struct Deconv3x3s2 {
     /// The shape.
     pub geometry: DeconvGeometry,
-    /// Output channels per block ([`block_rows`]).
+    /// Output channels per block (`block_rows`: 16 down to 1).
     pub rows: usize,
     /// The products' width.
     pub lanes: Lanes,

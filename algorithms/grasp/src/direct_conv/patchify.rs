@@ -79,7 +79,7 @@ impl PatchGeometry {
 pub struct Patchify {
     /// The shape.
     pub geometry: PatchGeometry,
-    /// Output channels per block ([`block_rows`]).
+    /// Output channels per block (`block_rows`: 16 down to 1).
     pub rows: usize,
     /// The products' width.
     pub lanes: Lanes,

@@ -111,7 +111,7 @@ impl PanelTiles {
 pub struct Winograd3x3 {
     /// The shape.
     pub geometry: Conv3x3Geometry,
-    /// Output channels per block ([`block_rows`]).
+    /// Output channels per block (`block_rows`: 16 down to 1).
     pub rows: usize,
     /// The products' width.
     pub lanes: Lanes,
@@ -172,7 +172,7 @@ impl Winograd3x3 {
     }
 
     /// Floats of one thread's panel scratch: `V` (`[xi][c_in][16]`) and `M` (`[xi][c_out][16]`),
-    /// each position [`xi_stride`] apart.
+    /// each position `xi_stride` apart.
     pub fn panel_scratch_len(&self) -> usize {
         XI * (xi_stride(self.geometry.c_in) + xi_stride(self.geometry.c_out))
     }
