@@ -186,6 +186,95 @@ fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
         err.contains("method model") && err.contains("bad.onnx"),
         "{err}"
     );
+    // So does an ablation given a broken file, and a file for a method without a model.
+    let ablation = format!("model-msr={}", bad.display());
+    let err = refused(&[
+        "eval",
+        "--scenes",
+        "3",
+        "--methods",
+        "seal,model-msr",
+        "--model-file",
+        &ablation,
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("method model-msr") && err.contains("bad.onnx"),
+        "{err}"
+    );
+    let err = refused(&[
+        "eval",
+        "--model-file",
+        "seal=x.onnx",
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
+    assert!(err.contains("\"seal\" runs no learned model"), "{err}");
+    let err = refused(&[
+        "eval",
+        "--model-file",
+        "model-msr",
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
+    assert!(err.contains("expected METHOD=PATH"), "{err}");
+    let _ = std::fs::remove_dir_all(root);
+}
+
+/// Per method, every attempt's (scene, attempt, pixel, outcome) in `eval-attempts.jsonl`.
+fn attempts_by_method(out: &Path) -> BTreeMap<String, Vec<String>> {
+    let text = std::fs::read_to_string(out.join("eval-attempts.jsonl")).unwrap();
+    let mut by: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for line in text.lines() {
+        let j: serde_json::Value = serde_json::from_str(line).unwrap();
+        let key = format!(
+            "{} {} {} {}",
+            j["scene"], j["attempt"], j["pixel"], j["result"]["outcome"]
+        );
+        by.entry(j["method"].as_str().unwrap().to_string())
+            .or_default()
+            .push(key);
+    }
+    by
+}
+
+#[test]
+fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
+    // model-msr given the shipped Dyn(Full) file decides and scores exactly as `model`
+    // (the built-in Dyn(Full)); another network, the built-in w/o PEN beside them, picks
+    // other pixels on the same scenes, so the equality says the file was used.
+    let root = tmpdir("model-file");
+    let out = root.join("ev");
+    let full = repo().join("models/dynamo_grasp_fast.onnx");
+    let file = format!("model-msr={}", full.display());
+    let text = run_ok(&[
+        "eval",
+        "--scenes",
+        "3",
+        "--grasps",
+        "2",
+        "--methods",
+        "model,model-msr,model-no-penalty",
+        "--model-file",
+        &file,
+        "--seed",
+        "9000000",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        text.contains(&format!(
+            "`model-msr` runs the model in `{}`",
+            full.display()
+        )),
+        "{text}"
+    );
+    let by = attempts_by_method(&out);
+    assert_eq!(by["model"].len(), 6);
+    assert_eq!(by["model-msr"], by["model"]);
+    assert_ne!(by["model-no-penalty"], by["model"]);
     let _ = std::fs::remove_dir_all(root);
 }
 

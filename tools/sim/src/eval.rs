@@ -107,6 +107,34 @@ impl Method {
         }
     }
 
+    /// The name of the learned model the method runs (`grasp-opt-normal` runs GRASP-OPT's),
+    /// none for the analytic methods and the VLM.
+    pub fn model_key(&self) -> Option<&'static str> {
+        match *self {
+            Self::Vlm
+            | Self::Scorer {
+                kind: ScorerKind::Centroid | ScorerKind::Seal,
+                ..
+            } => None,
+            Self::GraspOptNormal => Some("grasp-opt"),
+            Self::Scorer { .. } => Some(self.name()),
+        }
+    }
+
+    /// Parse `--model-file`'s `METHOD=PATH`: a learned method's name and an ONNX file.
+    pub fn parse_model_file(s: &str) -> Result<(&'static str, String), String> {
+        let (name, path) = s.split_once('=').ok_or_else(|| {
+            format!("--model-file {s:?}: expected METHOD=PATH, e.g. model-msr=runs/msr/model.onnx")
+        })?;
+        let key = Self::parse(name)?
+            .model_key()
+            .ok_or_else(|| format!("--model-file {s:?}: method {name:?} runs no learned model"))?;
+        if path.is_empty() {
+            return Err(format!("--model-file {s:?}: empty path"));
+        }
+        Ok((key, path.to_string()))
+    }
+
     /// What the method is, for the table (the thesis' column names).
     pub fn description(&self) -> &'static str {
         match self.name() {
@@ -170,6 +198,21 @@ pub struct EvalPlan {
     pub protocol: Protocol,
     /// The VLM method's settings (required when `methods` holds [`Method::Vlm`]).
     pub vlm: Option<VlmConfig>,
+    /// ONNX files that replace a learned method's model, by [`Method::model_key`]
+    /// (`dynamo eval --model-file model-msr=runs/msr/model.onnx`): how retrained ablations
+    /// are evaluated on the same scenes and noise as the built-in ones.
+    pub model_files: Vec<(&'static str, String)>,
+}
+
+impl EvalPlan {
+    /// The file that replaces `m`'s model, if any.
+    pub fn model_file(&self, m: &Method) -> Option<&str> {
+        let key = m.model_key()?;
+        self.model_files
+            .iter()
+            .find(|(k, _)| *k == key)
+            .map(|(_, f)| f.as_str())
+    }
 }
 
 /// One method on one scene.
@@ -250,12 +293,15 @@ fn method_states(cfg: &Config, plan: &EvalPlan) -> Result<Vec<MethodState>, Stri
     plan.methods
         .iter()
         .map(|m| match *m {
-            Method::Scorer { kind, builtin } => decider_state(cfg, m, kind, builtin, None),
+            Method::Scorer { kind, builtin } => {
+                decider_state(cfg, m, kind, builtin, plan.model_file(m), None)
+            }
             Method::GraspOptNormal => decider_state(
                 cfg,
                 m,
                 ScorerKind::Model,
                 Some(BuiltinModel::GraspOpt),
+                plan.model_file(m),
                 Some(ApproachSource::Normal),
             ),
             Method::Vlm => {
@@ -272,12 +318,13 @@ fn method_states(cfg: &Config, plan: &EvalPlan) -> Result<Vec<MethodState>, Stri
 }
 
 /// The pipeline's decision chain for a scorer method: `builtin` replaces the configured
-/// model, `approach` the configured approach source.
+/// model, `file` (from `--model-file`) both, `approach` the configured approach source.
 fn decider_state(
     cfg: &Config,
     m: &Method,
     kind: ScorerKind,
     builtin: Option<BuiltinModel>,
+    file: Option<&str>,
     approach: Option<ApproachSource>,
 ) -> Result<MethodState, String> {
     let mut cfg = cfg.clone();
@@ -285,6 +332,9 @@ fn decider_state(
     if let Some(b) = builtin {
         cfg.infer.builtin_model = b;
         cfg.infer.model_path.clear();
+    }
+    if let Some(f) = file {
+        cfg.infer.model_path = f.to_string();
     }
     if let Some(a) = approach {
         cfg.cluster.approach = a;
@@ -549,6 +599,12 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
         plan.seed + plan.scenes as u64,
         plan.grasps
     );
+    for (key, file) in &plan.model_files {
+        s.push_str(&format!("`{key}` runs the model in `{file}`.\n"));
+    }
+    if !plan.model_files.is_empty() {
+        s.push('\n');
+    }
     let first = rows.first().map_or("", |r| r.name);
     s.push_str(&format!(
         "| method | what | success | vs {first} (paired, 95 % CI) | std across scenes | picks | successes | no reachable candidate |"
@@ -690,6 +746,7 @@ mod tests {
             jobs: 1,
             protocol: Protocol::Decision,
             vlm: None,
+            model_files: Vec::new(),
         };
         let scene = |index: usize, proposed: usize, outcomes: [Outcome; 2]| SceneEval {
             index,

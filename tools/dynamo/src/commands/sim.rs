@@ -153,9 +153,15 @@ pub struct EvalArgs {
     /// k-th reachable candidate).
     #[arg(long, default_value = "decision")]
     protocol: String,
-    /// ONNX model for the `model` method (default: infer.model_path).
+    /// ONNX model for the `model` method (default: infer.model_path); the same as
+    /// `--model-file model=PATH`.
     #[arg(long)]
     model: Option<PathBuf>,
+    /// METHOD=PATH: a learned method (model, model-msr, model-no-penalty, model-rgb,
+    /// grasp-opt, which grasp-opt-normal shares) runs this ONNX file instead of its model,
+    /// e.g. retrained ablations on the same scenes and noise; repeatable.
+    #[arg(long = "model-file", value_name = "METHOD=PATH")]
+    model_files: Vec<String>,
     /// Training datasets whose seed ranges must not overlap the evaluation's.
     #[arg(long = "train-dataset")]
     train_datasets: Vec<PathBuf>,
@@ -476,6 +482,19 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     if let Some(m) = &a.model {
         cfg.infer.model_path = m.display().to_string();
     }
+    let mut model_files: Vec<(&'static str, String)> = Vec::new();
+    for f in &a.model_files {
+        let (key, path) = Method::parse_model_file(f).or_else(bad_input)?;
+        if model_files.iter().any(|(k, _)| *k == key) {
+            return bad_input(format!("--model-file {f:?}: {key} is given twice"));
+        }
+        if key == "model" && a.model.is_some() {
+            return bad_input(format!(
+                "--model-file {f:?}: --model already names model's file"
+            ));
+        }
+        model_files.push((key, path));
+    }
     // The RGB model needs the scenes' colour; the other methods read only the first four
     // channels, and colour draws from its own seed: their scenes and results do not change.
     if methods.iter().any(|m| m.name() == "model-rgb") {
@@ -504,6 +523,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             true => Some(a.vlm.load()?),
             false => None,
         },
+        model_files,
     };
     let progress = Progress::new(a.scenes, "scenes", a.run.quiet);
     let t0 = Instant::now();
