@@ -120,19 +120,20 @@ def augment(
     x = x.clone()
     y = y.clone()
     b = x.shape[0]
+    dev = x.device  # `gen` must live there too
     if x.shape[1] == 7:
-        gains = 0.7 + 0.6 * torch.rand(b, 3, 1, 1, generator=gen)
-        order = torch.argsort(torch.rand(b, 3, generator=gen), dim=1)
+        gains = 0.7 + 0.6 * torch.rand(b, 3, 1, 1, generator=gen, device=dev)
+        order = torch.argsort(torch.rand(b, 3, generator=gen, device=dev), dim=1)
         rgb = torch.gather(x[:, 4:7], 1, order[:, :, None, None].expand(-1, -1, 256, 256))
         rgb = (rgb * gains).clamp(0, 1)
-        drop = (torch.rand(b, generator=gen) < colour_dropout)[:, None, None, None]
+        drop = (torch.rand(b, generator=gen, device=dev) < colour_dropout)[:, None, None, None]
         x[:, 4:7] = torch.where(drop, torch.full_like(rgb, 0.5), rgb)
-    sigma = torch.rand(b, 1, 1, 1, generator=gen) * max_sigma_m
-    field = torch.randn(b, 3, 16, 16, generator=gen)
+    sigma = torch.rand(b, 1, 1, 1, generator=gen, device=dev) * max_sigma_m
+    field = torch.randn(b, 3, 16, 16, generator=gen, device=dev)
     field = F.interpolate(field, size=(256, 256), mode="bilinear", align_corners=False)
     valid = (x[:, 2:3] > 0).float()
     x[:, 0:3] += field * sigma * valid
-    flip = torch.rand(b, generator=gen) < 0.5
+    flip = torch.rand(b, generator=gen, device=dev) < 0.5
     if flip.any():
         xf = torch.flip(x[flip], dims=[-1])
         mask = xf[:, 3:4]

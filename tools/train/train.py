@@ -223,7 +223,14 @@ def main() -> int:
     lead = rank == 0
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
-    torch.use_deterministic_algorithms(True)
+    if device == "cpu":
+        torch.use_deterministic_algorithms(True)
+    else:
+        # cuBLAS is deterministic only with a fixed workspace; a few CUDA kernels (the
+        # backward of L_Ymax's gather among them, in some PyTorch versions) have no
+        # deterministic form at all: warn about those instead of stopping the run.
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
     if args.threads:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -261,6 +268,10 @@ def main() -> int:
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.step, gamma=args.gamma)
     gen = torch.Generator().manual_seed(args.seed)
+    # Augmentation runs where the batch trains: on a GPU the CPU would otherwise be the
+    # bottleneck (a batch of 128 is 134 MB of noise fields and flips). On the CPU it draws
+    # from the shuffling generator, as it always has, so CPU runs stay bit for bit the same.
+    aug_gen = gen if device == "cpu" else torch.Generator(device=device).manual_seed(args.seed)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     curve = []
     train_start = time.time()
@@ -274,10 +285,10 @@ def main() -> int:
             # Every rank draws the same augmentation of the whole batch, then trains on its
             # share of it: the ranks together see what one process would.
             idx = perm[i : i + args.batch]
-            xb, yb = dataset.augment(xt[idx], yt[idx], gen)
             if len(idx) < world:
                 continue  # every rank skips it alike: a rank without samples would stall DDP
-            xb, yb = xb[rank::world].to(device), yb[rank::world].to(device)
+            xb, yb = dataset.augment(xt[idx].to(device), yt[idx].to(device), aug_gen)
+            xb, yb = xb[rank::world], yb[rank::world]
             loss = objective(net(xb), yb)
             opt.zero_grad()
             loss.backward()
