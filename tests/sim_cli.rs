@@ -186,40 +186,49 @@ fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
         err.contains("method model") && err.contains("bad.onnx"),
         "{err}"
     );
-    // So does an ablation given a broken file, and a file for a method without a model.
+    // So does an ablation given a broken file; a file for a method without a model, or
+    // without its method, is refused too.
     let ablation = format!("model-msr={}", bad.display());
-    let err = refused(&[
+    for (args, expected) in [
+        (
+            vec!["--methods", "seal,model-msr", "--model-file", &ablation],
+            "method model-msr",
+        ),
+        (
+            vec!["--model-file", "seal=x.onnx"],
+            "\"seal\" runs no learned model",
+        ),
+        (vec!["--model-file", "model-msr"], "expected METHOD=PATH"),
+    ] {
+        let mut all = vec!["eval", "--scenes", "3", "--out", ev.to_str().unwrap()];
+        all.extend(args);
+        let err = refused(&all);
+        assert!(err.contains(expected), "{all:?}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(root);
+}
+
+/// `dynamo eval` of `methods` on 3 scenes from seed 9 000 000, 2 grasps each, into `out`;
+/// its stdout.
+fn eval_3_scenes(methods: &str, extra: &[&str], out: &Path) -> String {
+    let mut args = vec![
         "eval",
         "--scenes",
         "3",
+        "--grasps",
+        "2",
         "--methods",
-        "seal,model-msr",
-        "--model-file",
-        &ablation,
+        methods,
+    ];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&[
+        "--seed",
+        "9000000",
+        "--quiet",
         "--out",
-        ev.to_str().unwrap(),
+        out.to_str().unwrap(),
     ]);
-    assert!(
-        err.contains("method model-msr") && err.contains("bad.onnx"),
-        "{err}"
-    );
-    let err = refused(&[
-        "eval",
-        "--model-file",
-        "seal=x.onnx",
-        "--out",
-        ev.to_str().unwrap(),
-    ]);
-    assert!(err.contains("\"seal\" runs no learned model"), "{err}");
-    let err = refused(&[
-        "eval",
-        "--model-file",
-        "model-msr",
-        "--out",
-        ev.to_str().unwrap(),
-    ]);
-    assert!(err.contains("expected METHOD=PATH"), "{err}");
-    let _ = std::fs::remove_dir_all(root);
+    run_ok(&args)
 }
 
 /// Per method, every attempt's (scene, attempt, pixel, outcome) in `eval-attempts.jsonl`.
@@ -248,22 +257,11 @@ fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
     let out = root.join("ev");
     let full = repo().join("models/dynamo_grasp_fast.onnx");
     let file = format!("model-msr={}", full.display());
-    let text = run_ok(&[
-        "eval",
-        "--scenes",
-        "3",
-        "--grasps",
-        "2",
-        "--methods",
+    let text = eval_3_scenes(
         "model,model-msr,model-no-penalty",
-        "--model-file",
-        &file,
-        "--seed",
-        "9000000",
-        "--quiet",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &["--model-file", &file],
+        &out,
+    );
     assert!(
         text.contains(&format!(
             "`model-msr` runs the model in `{}`",
@@ -282,20 +280,7 @@ fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
 fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     let root = tmpdir("eval");
     let out = root.join("ev");
-    let text = run_ok(&[
-        "eval",
-        "--scenes",
-        "3",
-        "--grasps",
-        "2",
-        "--methods",
-        "centroid,seal,model",
-        "--seed",
-        "9000000",
-        "--quiet",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let text = eval_3_scenes("centroid,seal,model", &[], &out);
     for m in ["centroid", "seal", "model"] {
         assert!(text.contains(&format!("| {m} |")), "{text}");
     }
