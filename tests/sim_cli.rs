@@ -208,9 +208,9 @@ fn bad_simulator_parameters_and_shards_fail_before_any_scene() {
     let _ = std::fs::remove_dir_all(root);
 }
 
-/// `dynamo eval` of `methods` on 3 scenes from seed 9 000 000, 2 grasps each, into `out`;
-/// its stdout.
-fn eval_3_scenes(methods: &str, extra: &[&str], out: &Path) -> String {
+/// `dynamo eval` of `methods` on 3 scenes from `seed`, 2 grasps each, into `out`; its
+/// stdout.
+fn eval_3_scenes(methods: &str, seed: &str, extra: &[&str], out: &Path) -> String {
     let mut args = vec![
         "eval",
         "--scenes",
@@ -221,13 +221,7 @@ fn eval_3_scenes(methods: &str, extra: &[&str], out: &Path) -> String {
         methods,
     ];
     args.extend_from_slice(extra);
-    args.extend_from_slice(&[
-        "--seed",
-        "9000000",
-        "--quiet",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    args.extend_from_slice(&["--seed", seed, "--quiet", "--out", out.to_str().unwrap()]);
     run_ok(&args)
 }
 
@@ -259,6 +253,7 @@ fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
     let file = format!("model-msr={}", full.display());
     let text = eval_3_scenes(
         "model,model-msr,model-no-penalty",
+        "9000000",
         &["--model-file", &file],
         &out,
     );
@@ -280,7 +275,9 @@ fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
 fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     let root = tmpdir("eval");
     let out = root.join("ev");
-    let text = eval_3_scenes("centroid,seal,model", &[], &out);
+    // Scenes 196-198 of the default evaluation set: reach refusals and tool collisions
+    // among the picks, for the causes below the table.
+    let text = eval_3_scenes("centroid,seal,model", "9000196", &[], &out);
     for m in ["centroid", "seal", "model"] {
         assert!(text.contains(&format!("| {m} |")), "{text}");
     }
@@ -307,6 +304,32 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
         let sum: u64 = f[11..].iter().map(|x| x.parse::<u64>().unwrap()).sum();
         assert_eq!(sum, 6, "{row}");
     }
+    // The causes listed under the table account for every refusal and collision.
+    let md = std::fs::read_to_string(out.join("eval.md")).unwrap();
+    let (mut all_reach, mut all_sweep) = (0, 0);
+    for row in &rows[1..] {
+        let f: Vec<&str> = row.split(',').collect();
+        let column = |i: usize| f[i].parse::<u64>().unwrap();
+        let (collision, unreachable, arm_collision) = (column(12), column(13), column(14));
+        let causes = md
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("- {}: ", f[0])))
+            .unwrap_or_else(|| panic!("no causes line for {}: {md}", f[0]));
+        let (mut reach, mut sweep_collisions) = (0, 0);
+        for cause in causes.split(", ").filter(|c| !c.is_empty()) {
+            let (what, n) = cause.rsplit_once(' ').unwrap();
+            let n: u64 = n.parse().unwrap();
+            if what.starts_with("reach: ") {
+                reach += n;
+            } else if what.starts_with("sweep: collision ") {
+                sweep_collisions += n;
+            }
+        }
+        assert_eq!(reach, unreachable + arm_collision, "{row}: {causes}");
+        assert_eq!(sweep_collisions, collision, "{row}: {causes}");
+        (all_reach, all_sweep) = (all_reach + reach, all_sweep + sweep_collisions);
+    }
+    assert!(all_reach > 0 && all_sweep > 0, "{md}");
     let png = std::fs::read(out.join("eval.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert_eq!(

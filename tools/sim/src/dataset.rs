@@ -21,7 +21,9 @@
 use crate::config::SimConfig;
 use crate::episode::{prepare, Episode};
 use crate::grasp::Outcome;
-use crate::label::{outcome_counts, refusal_counts, LabelledGrasp, Labeller, ANGLE_LABEL_CHANNELS};
+use crate::label::{
+    outcome_counts, refusal_counts, touch_counts, LabelledGrasp, Labeller, ANGLE_LABEL_CHANNELS,
+};
 use dynamo_contract::{GRID, GRID_CELLS, TENSOR_CHANNELS, TENSOR_CHANNELS_RGB};
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::planner::ReachPlanner;
@@ -134,6 +136,8 @@ pub struct SceneRecord {
     pub outcomes: [u64; 8],
     /// Reach refusals by reason.
     pub refusals: BTreeMap<String, u64>,
+    /// First touches of the approach sweeps that ended an attempt.
+    pub touches: BTreeMap<String, u64>,
     /// GRASP-OPT's angle trials.
     pub angles: AngleTally,
 }
@@ -288,6 +292,7 @@ fn generate_scene_files(
         labelled: grasps.len(),
         outcomes,
         refusals: refusal_counts(grasps.iter().map(|g| &g.result)),
+        touches: touch_counts(grasps.iter().map(|g| &g.result)),
         angles: AngleTally::of(&grasps),
     })
 }
@@ -306,6 +311,9 @@ pub struct GenSummary {
     pub outcomes: [u64; 8],
     /// Reach refusals by reason (`collision tool_body/floor`, `joint_limit`, ...).
     pub refusals: BTreeMap<String, u64>,
+    /// First touches of the approach sweeps that ended an attempt (`collision
+    /// tool_body/side_+y`, `collision cup/object`, ...).
+    pub touches: BTreeMap<String, u64>,
     /// GRASP-OPT's angle trials.
     pub angles: AngleTally,
 }
@@ -380,6 +388,9 @@ pub fn generate(
         }
         for (k, n) in &r.refusals {
             *summary.refusals.entry(k.clone()).or_insert(0) += n;
+        }
+        for (k, n) in &r.touches {
+            *summary.touches.entry(k.clone()).or_insert(0) += n;
         }
         summary.angles.add(&r.angles);
     }

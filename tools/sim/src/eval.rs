@@ -23,13 +23,14 @@
 use crate::config::SimConfig;
 use crate::episode::{command_of, prepare, reachable, Episode};
 use crate::grasp::{execute, GraspResult, GraspRig, Outcome};
-use crate::label::{attempt_seed, outcome_counts};
+use crate::label::{attempt_seed, counts_line, outcome_counts, refusal_counts, touch_counts};
 use dynamo_contract::GraspCandidate;
 use dynamo_grasp::crop::CropScratch;
 use dynamo_grasp::planner::ReachPlanner;
 use dynamo_grasp::Decider;
 use dynamo_rt_config::{ApproachSource, BuiltinModel, Config, Scorer as ScorerKind};
 use dynamo_vlm::{VlmConfig, VlmFrame, VlmSelector};
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Candidates ranked per scene before the reach filter.
@@ -264,6 +265,9 @@ pub struct MethodSummary {
     pub no_candidate: u64,
     /// Scenes with no reachable candidate.
     pub scenes_without_reachable: usize,
+    /// The reach stage's refusals (`arm_collision`, `unreachable`) by reason, and what the
+    /// tool touched first where that ended an attempt (`collision`, `missed_target`).
+    pub causes: BTreeMap<String, u64>,
     /// Against the plan's first method on the same scenes: the mean per-scene difference of
     /// success rates and the half-width of its 95 % confidence interval (paired, normal
     /// approximation: 1.96 sd / sqrt(n)). None for the first method itself.
@@ -560,12 +564,18 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
                 0.0
             };
             let proposing = |s: &&SceneEval| s.methods[m].proposed > 0;
-            let outcomes = outcome_counts(
+            let attempts = || {
                 scenes
                     .iter()
                     .filter(proposing)
-                    .flat_map(|s| &s.methods[m].attempts),
-            );
+                    .flat_map(|s| &s.methods[m].attempts)
+            };
+            let outcomes = outcome_counts(attempts());
+            let reach = refusal_counts(attempts()).into_iter();
+            let sweep = touch_counts(attempts()).into_iter();
+            let causes = (reach.map(|(k, n)| (format!("reach: {k}"), n)))
+                .chain(sweep.map(|(k, n)| (format!("sweep: {k}"), n)))
+                .collect();
             let no_candidate = scenes
                 .iter()
                 .filter(|s| !proposing(s))
@@ -584,6 +594,7 @@ pub fn summarise(plan: &EvalPlan, scenes: &[SceneEval]) -> Vec<MethodSummary> {
                     .iter()
                     .filter(|s| s.methods[m].reachable == 0)
                     .count(),
+                causes,
                 paired_vs_first: (m > 0).then(|| paired_difference(&rates, &first)),
             }
         })
@@ -639,6 +650,12 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
         }
         s.push_str(&format!(" {} |", r.no_candidate));
         s.push('\n');
+    }
+    s.push_str(
+        "\nWhy attempts failed before the push: the reach stage's refusals (`reach: status @phase link/wall`; outcomes arm_collision, unreachable) and what the tool's approach sweep touched first (`sweep: outcome part/wall or object`; collision, missed_target):\n\n",
+    );
+    for r in rows {
+        s.push_str(&format!("- {}: {}\n", r.name, counts_line(&r.causes)));
     }
     s
 }

@@ -164,6 +164,9 @@ pub struct FirstTouch {
     /// The object's instance id; none = a bin wall.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub object: Option<u8>,
+    /// The bin wall (`floor`, `ceiling`, `back`, `side_-y`, `side_+y`); none = an object.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wall: Option<&'static str>,
 }
 
 /// The result of one attempt.
@@ -210,6 +213,13 @@ pub struct ReachRefusal {
     /// For `collision`: the wall.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub wall: Option<&'static str>,
+}
+
+impl FirstTouch {
+    /// `part/wall` or `part/object`, for tables.
+    pub fn label(&self) -> String {
+        format!("{}/{}", self.part, self.wall.unwrap_or("object"))
+    }
 }
 
 impl ReachRefusal {
@@ -333,7 +343,7 @@ fn first_touch(
             (cyl.radius - cup_wall_allowance_m).max(1e-4),
         );
         for (handle, c) in phys.world.colliders.iter() {
-            let is_wall = !phys.objects.iter().any(|o| o.2 == handle);
+            let is_wall = phys.walls.iter().any(|w| w.0 == handle);
             let shape = if name == "cup" && is_wall {
                 &narrow
             } else {
@@ -436,6 +446,7 @@ pub fn execute(
     let line_origin = cmd.point_m - v * rig.approach_start_m;
     let travel = rig.approach_start_m + 0.05;
     let object_of = |c: ColliderHandle| phys.objects.iter().find(|o| o.2 == c).map(|o| o.0);
+    let wall_of = |c: ColliderHandle| phys.walls.iter().find(|w| w.0 == c).map(|w| w.1);
     match first_touch(
         &phys,
         line_origin,
@@ -455,6 +466,7 @@ pub fn execute(
                 first_touch: Some(FirstTouch {
                     part,
                     object: object_of(c),
+                    wall: wall_of(c),
                 }),
                 ..GraspResult::from_outcome(outcome)
             };

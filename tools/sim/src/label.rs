@@ -298,6 +298,27 @@ pub fn refusal_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> BTr
     n
 }
 
+/// What the tool touched first in the approach sweeps that ended an attempt, by outcome,
+/// part and wall or object (`collision tool_body/side_+y`, `missed_target tool_rod/object`).
+pub fn touch_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> BTreeMap<String, u64> {
+    let mut n = BTreeMap::new();
+    for r in results {
+        if let Some(t) = &r.first_touch {
+            *n.entry(format!("{} {}", r.outcome.name(), t.label()))
+                .or_insert(0) += 1;
+        }
+    }
+    n
+}
+
+/// `key count, ...`, the largest count first (ties by key), for summaries.
+pub fn counts_line(counts: &BTreeMap<String, u64>) -> String {
+    let mut v: Vec<(&String, &u64)> = counts.iter().collect();
+    v.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+    let line: Vec<String> = v.iter().map(|(k, n)| format!("{k} {n}")).collect();
+    line.join(", ")
+}
+
 /// Outcome counts of a set of grasps, in [`Outcome::ALL`] order.
 pub fn outcome_counts<'a>(results: impl Iterator<Item = &'a GraspResult>) -> [u64; 8] {
     let mut n = [0u64; 8];

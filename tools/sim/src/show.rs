@@ -307,9 +307,11 @@ fn draw(
         (None, Some(t)) => format!(
             "the {} touched {} first",
             t.part,
-            t.object
-                .map(|id| format!("object {id}"))
-                .unwrap_or_else(|| "the bin".into())
+            match (t.object, t.wall) {
+                (Some(id), _) => format!("object {id}"),
+                (None, Some(w)) => format!("the bin's {w}"),
+                (None, None) => "the bin".into(),
+            }
         ),
         _ => String::new(),
     };

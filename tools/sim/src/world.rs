@@ -65,6 +65,9 @@ pub struct PhysicsScene {
     pub world: PhysicsWorld,
     /// Body and collider per object, in `scene.objects` order.
     pub objects: Vec<(u8, RigidBodyHandle, ColliderHandle)>,
+    /// The bin walls' colliders and names (the reach stage's: `floor`, `ceiling`, `back`,
+    /// `side_-y`, `side_+y`).
+    pub walls: Vec<(ColliderHandle, &'static str)>,
 }
 
 /// Draw the domain randomisation of each object deterministically from `seed`.
@@ -162,34 +165,42 @@ pub fn build_world(
     let c = (lo + hi) * 0.5;
     let h = (hi - lo) * 0.5;
     let w = WALL_M * 0.5;
-    // (centre, half extents): floor, ceiling, back, two sides; each overlaps the corners.
+    // (name, centre, half extents): floor, ceiling, back, two sides; each overlaps the
+    // corners.
     let walls = [
         (
+            "floor",
             Vec3::new(c.x, c.y, lo.z - w),
             Vec3::new(h.x + WALL_M, h.y + WALL_M, w),
         ),
         (
+            "ceiling",
             Vec3::new(c.x, c.y, hi.z + w),
             Vec3::new(h.x + WALL_M, h.y + WALL_M, w),
         ),
         (
+            "back",
             Vec3::new(hi.x + w, c.y, c.z),
             Vec3::new(w, h.y + WALL_M, h.z + WALL_M),
         ),
         (
+            "side_-y",
             Vec3::new(c.x, lo.y - w, c.z),
             Vec3::new(h.x + WALL_M, w, h.z + WALL_M),
         ),
         (
+            "side_+y",
             Vec3::new(c.x, hi.y + w, c.z),
             Vec3::new(h.x + WALL_M, w, h.z + WALL_M),
         ),
     ];
-    for (centre, half) in walls {
-        world.insert(
+    let mut wall_handles = Vec::with_capacity(walls.len());
+    for (name, centre, half) in walls {
+        let (_, collider) = world.insert(
             RigidBodyBuilder::fixed().translation(centre),
             ColliderBuilder::cuboid(half.x, half.y, half.z).friction(cfg.bin_friction),
         );
+        wall_handles.push((collider, name));
     }
     let mut handles = Vec::with_capacity(objects.len());
     for (o, p) in objects.iter().zip(props) {
@@ -207,6 +218,7 @@ pub fn build_world(
     PhysicsScene {
         world,
         objects: handles,
+        walls: wall_handles,
     }
 }
 

@@ -350,10 +350,16 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
     );
     println!("outcomes: {}", outcome_line(&summary.outcomes));
     if !summary.refusals.is_empty() {
-        let mut by_count: Vec<(&String, &u64)> = summary.refusals.iter().collect();
-        by_count.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
-        let line: Vec<String> = by_count.iter().map(|(k, n)| format!("{k} {n}")).collect();
-        println!("reach refusals (status, link/wall): {}", line.join(", "));
+        println!(
+            "reach refusals (status, link/wall): {}",
+            dynamo_sim::label::counts_line(&summary.refusals)
+        );
+    }
+    if !summary.touches.is_empty() {
+        println!(
+            "approach sweeps (outcome, tool part/what it touched first): {}",
+            dynamo_sim::label::counts_line(&summary.touches)
+        );
     }
     let t = &summary.angles;
     if t.points > 0 {
