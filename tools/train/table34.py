@@ -145,9 +145,9 @@ def report(args, sets: list[tuple[int, int]]) -> str:
         for s, _ in sets:
             d, h = paired(rates[s][a], rates[s][b])
             holds[s] &= d > 0
-            cells.append(f"{d:+.2f} ± {h:.2f}")
+            cells.append(f"{d:+.2f} ± {h:.2f}{' *' if abs(d) > h else ''}")
         lines.append(f"| {an} - {bn} | {at - bt:+.2f} | {' | '.join(cells)} |")
-    lines += ["", "The thesis' order " + "; ".join(
+    lines += ["", "`*`: the interval excludes 0.", "", "The thesis' order " + "; ".join(
         f"on seeds {s}..: {'holds' if holds[s] else 'does not hold'}" for s, _ in sets) + "."]
     return "\n".join(lines) + "\n"
 
