@@ -61,6 +61,12 @@ pub struct SimConfig {
     /// The cup's lip gives way by this much against a bin wall before the contact counts as
     /// a collision in the approach sweep, metres (the rigid parts get no allowance).
     pub cup_wall_allowance_m: f32,
+    /// How far the physics bin's floor, ceiling and side walls reach out in front of the
+    /// opening's plane, metres, in [0, 0.02]. The reach stage's pod and the original's pod
+    /// end at that plane: 0 is their geometry. The default, 0.02, is what every shipped
+    /// dataset was labelled with; it makes a tool passing just below the floor's front edge,
+    /// which the reach stage clears, a `collision` (docs/simulator.md: "Known defect").
+    pub wall_overhang_m: f32,
     /// Largest execution time from first contact, seconds (timeout = failure).
     pub horizon_s: f32,
     /// The original's oscillation test: the force sampled at 60 Hz, a rolling mean over 10
@@ -117,6 +123,7 @@ impl Default for SimConfig {
             ramp_n_per_s: 30.0,
             max_force_n: 30.0,
             cup_wall_allowance_m: 0.002,
+            wall_overhang_m: 0.02,
             horizon_s: 3.0,
             oscillation_drop_n: 0.8,
             mass_jitter: 0.0,
@@ -196,6 +203,13 @@ impl SimConfig {
                 key: "cup_wall_allowance_m",
                 value: self.cup_wall_allowance_m.to_string(),
                 why: "must be in [0, 0.01) metres",
+            });
+        }
+        if !(0.0..=0.02).contains(&self.wall_overhang_m) {
+            return Err(SimConfigError {
+                key: "wall_overhang_m",
+                value: self.wall_overhang_m.to_string(),
+                why: "must be in [0, 0.02] metres (at most the walls' thickness)",
             });
         }
         positive("horizon_s", self.horizon_s)?;
@@ -299,6 +313,8 @@ mod tests {
         assert!(e.contains("sim.push_gain_n_s_per_m = -1"), "{e}");
         let e = SimConfig::from_toml_str("[sim]\nspawn_x_m = [0.2, 0.1]\n").unwrap_err();
         assert!(e.contains("sim.spawn_x_m"), "{e}");
+        let e = SimConfig::from_toml_str("[sim]\nwall_overhang_m = 0.05\n").unwrap_err();
+        assert!(e.contains("sim.wall_overhang_m = 0.05"), "{e}");
         let e = SimConfig::from_toml_str("[sim]\nfriction_range = [0.8, 0.2]\n").unwrap_err();
         assert!(e.contains("sim.friction_range"), "{e}");
         let e = SimConfig::from_toml_str("[sim]\nno_such_key = 1\n").unwrap_err();

@@ -165,18 +165,27 @@ pub fn build_world(
     let c = (lo + hi) * 0.5;
     let h = (hi - lo) * 0.5;
     let w = WALL_M * 0.5;
+    // The floor, ceiling and sides run from `overhang` in front of the opening (x = lo.x)
+    // to the back wall's far face; `cx` and `hx` are their centre and half length in x.
+    let overhang = cfg.wall_overhang_m;
+    // (Written as offsets from the interior's centre and half length so that an overhang
+    // of WALL_M gives bit for bit the boxes every shipped dataset was labelled in.)
+    let (cx, hx) = (
+        c.x + (WALL_M - overhang) * 0.5,
+        h.x + (WALL_M + overhang) * 0.5,
+    );
     // (name, centre, half extents): floor, ceiling, back, two sides; each overlaps the
     // corners.
     let walls = [
         (
             "floor",
-            Vec3::new(c.x, c.y, lo.z - w),
-            Vec3::new(h.x + WALL_M, h.y + WALL_M, w),
+            Vec3::new(cx, c.y, lo.z - w),
+            Vec3::new(hx, h.y + WALL_M, w),
         ),
         (
             "ceiling",
-            Vec3::new(c.x, c.y, hi.z + w),
-            Vec3::new(h.x + WALL_M, h.y + WALL_M, w),
+            Vec3::new(cx, c.y, hi.z + w),
+            Vec3::new(hx, h.y + WALL_M, w),
         ),
         (
             "back",
@@ -185,13 +194,13 @@ pub fn build_world(
         ),
         (
             "side_-y",
-            Vec3::new(c.x, lo.y - w, c.z),
-            Vec3::new(h.x + WALL_M, w, h.z + WALL_M),
+            Vec3::new(cx, lo.y - w, c.z),
+            Vec3::new(hx, w, h.z + WALL_M),
         ),
         (
             "side_+y",
-            Vec3::new(c.x, hi.y + w, c.z),
-            Vec3::new(h.x + WALL_M, w, h.z + WALL_M),
+            Vec3::new(cx, hi.y + w, c.z),
+            Vec3::new(hx, w, h.z + WALL_M),
         ),
     ];
     let mut wall_handles = Vec::with_capacity(walls.len());
@@ -409,6 +418,40 @@ mod tests {
 
     fn bin() -> Bin {
         Bin::from_size(dynamo_rt_config::DYNAMO_GRASP_BIN_SIZE_M)
+    }
+
+    /// The walls containing a bin-frame point.
+    fn walls_at(phys: &PhysicsScene, p: Vec3) -> Vec<&'static str> {
+        phys.walls
+            .iter()
+            .filter(|(h, _)| {
+                let c = &phys.world.colliders[*h];
+                c.shape().contains_point(c.position(), p)
+            })
+            .map(|&(_, name)| name)
+            .collect()
+    }
+
+    #[test]
+    fn walls_reach_in_front_of_the_opening_only_by_the_configured_overhang() {
+        let b = bin();
+        // 10 mm in front of the opening's plane, 5 mm below the floor's top, mid-width.
+        let in_front = Vec3::new(b.min.x - 0.01, 0.0, b.min.z - 0.005);
+        // The same point 10 mm inside the bin is floor either way.
+        let inside = Vec3::new(b.min.x + 0.01, 0.0, b.min.z - 0.005);
+        let world = |overhang_m: f32| {
+            let cfg = SimConfig {
+                wall_overhang_m: overhang_m,
+                ..SimConfig::default()
+            };
+            build_world(&b, &[], &[], &cfg, 0.0)
+        };
+        let shipped = world(SimConfig::default().wall_overhang_m);
+        assert_eq!(walls_at(&shipped, in_front), ["floor"]);
+        let flush = world(0.0);
+        assert!(walls_at(&flush, in_front).is_empty());
+        assert_eq!(walls_at(&flush, inside), ["floor"]);
+        assert_eq!(walls_at(&shipped, inside), ["floor"]);
     }
 
     #[test]
