@@ -275,9 +275,10 @@ fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
 fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     let root = tmpdir("eval");
     let out = root.join("ev");
-    // Scenes 196-198 of the default evaluation set: reach refusals and tool collisions
-    // among the picks, for the causes below the table.
-    let text = eval_3_scenes("centroid,seal,model", "9000196", &[], &out);
+    // Scenes 206-208 of the default evaluation set: centroid's picks alone have reach
+    // refusals and tool collisions (whatever the shipped model picks), for the causes
+    // below the table.
+    let text = eval_3_scenes("centroid,seal,model", "9000206", &[], &out);
     for m in ["centroid", "seal", "model"] {
         assert!(text.contains(&format!("| {m} |")), "{text}");
     }

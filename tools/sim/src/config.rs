@@ -63,9 +63,10 @@ pub struct SimConfig {
     pub cup_wall_allowance_m: f32,
     /// How far the physics bin's floor, ceiling and side walls reach out in front of the
     /// opening's plane, metres, in [0, 0.02]. The reach stage's pod and the original's pod
-    /// end at that plane: 0 is their geometry. The default, 0.02, is what every shipped
-    /// dataset was labelled with; it makes a tool passing just below the floor's front edge,
-    /// which the reach stage clears, a `collision` (docs/simulator.md: "Known defect").
+    /// end at that plane: 0, the default, is their geometry. 0.02 (the walls' thickness) is
+    /// the bin every dataset before 2026-12-25 was labelled in; it makes a tool passing just
+    /// below the floor's front edge, which the reach stage clears, a `collision`
+    /// (docs/simulator.md: "The bin's front edge").
     pub wall_overhang_m: f32,
     /// Largest execution time from first contact, seconds (timeout = failure).
     pub horizon_s: f32,
@@ -123,7 +124,7 @@ impl Default for SimConfig {
             ramp_n_per_s: 30.0,
             max_force_n: 30.0,
             cup_wall_allowance_m: 0.002,
-            wall_overhang_m: 0.02,
+            wall_overhang_m: 0.0,
             horizon_s: 3.0,
             oscillation_drop_n: 0.8,
             mass_jitter: 0.0,

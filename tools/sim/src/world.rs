@@ -169,7 +169,7 @@ pub fn build_world(
     // to the back wall's far face; `cx` and `hx` are their centre and half length in x.
     let overhang = cfg.wall_overhang_m;
     // (Written as offsets from the interior's centre and half length so that an overhang
-    // of WALL_M gives bit for bit the boxes every shipped dataset was labelled in.)
+    // of WALL_M gives bit for bit the boxes the datasets before 2026-12-25 were labelled in.)
     let (cx, hx) = (
         c.x + (WALL_M - overhang) * 0.5,
         h.x + (WALL_M + overhang) * 0.5,
@@ -446,12 +446,12 @@ mod tests {
             };
             build_world(&b, &[], &[], &cfg, 0.0)
         };
-        let shipped = world(SimConfig::default().wall_overhang_m);
-        assert_eq!(walls_at(&shipped, in_front), ["floor"]);
-        let flush = world(0.0);
+        let overhanging = world(0.02);
+        assert_eq!(walls_at(&overhanging, in_front), ["floor"]);
+        let flush = world(SimConfig::default().wall_overhang_m);
         assert!(walls_at(&flush, in_front).is_empty());
         assert_eq!(walls_at(&flush, inside), ["floor"]);
-        assert_eq!(walls_at(&shipped, inside), ["floor"]);
+        assert_eq!(walls_at(&overhanging, inside), ["floor"]);
     }
 
     #[test]
