@@ -43,13 +43,16 @@ def grasp_opt_labels(label: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return y
 
 
-def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", outputs: int = 1):
+def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", outputs: int = 1,
+         channels: int | None = None):
     """Inputs (N, C, 256, 256) float32, labels (N, 256, 256) float32 (or (N, 3, 256, 256)
     with `outputs` 3: GRASP-OPT's targets from the angle maps, [`grasp_opt_labels`]),
     manifest entries.
 
     C is 4 (x, y, z, mask) or, for a dataset generated with `camera.colour = true`, 7 (and
-    r, g, b in 0..1: DYNAMO-GRASP RGB); every scene of a dataset has the same C.
+    r, g, b in 0..1: DYNAMO-GRASP RGB); every scene of a dataset has the same C. `channels` 4
+    reads only the first four of a colour dataset (its depth channels are a depth dataset's,
+    byte for byte), so one colour dataset serves a depth model too.
 
     `labels`: "penalty" reads the dataset's label maps (a success scores 1 - p_move by the
     original's rule); "no-penalty" rebuilds them from the manifest's grasps with every success
@@ -66,23 +69,26 @@ def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", o
         raise ValueError(f"{dataset_dir}/manifest.json: format {manifest.get('format')!r}")
     entries = manifest["entries"][:limit] if limit else manifest["entries"]
     n = len(entries)
-    channels = np.load(dataset_dir / entries[0]["input"], mmap_mode="r").shape[0] if n else 4
-    if channels not in (4, 7):
-        raise ValueError(f"{entries[0]['input']}: {channels} channels; expected 4 or 7")
+    stored = np.load(dataset_dir / entries[0]["input"], mmap_mode="r").shape[0] if n else 4
+    if stored not in (4, 7):
+        raise ValueError(f"{entries[0]['input']}: {stored} channels; expected 4 or 7")
+    if channels is None:
+        channels = stored
+    elif channels not in (4, 7) or channels > stored:
+        raise ValueError(f"channels {channels}: the dataset has {stored}; expected 4 or {stored}")
     if outputs == 3 and n and "angle" not in entries[0]:
         raise ValueError(f"{dataset_dir}: no angle labels (generate with --sim tools/sim/grasp_opt.toml)")
     x = np.empty((n, channels, 256, 256), np.float32)
     y = np.empty((n, 256, 256) if outputs == 1 else (n, 3, 256, 256), np.float32)
     for i, e in enumerate(entries):
-        xi = np.load(dataset_dir / e["input"])
+        xi = np.load(dataset_dir / e["input"], mmap_mode="r")
         yi = np.load(dataset_dir / e["label"])
+        if xi.shape != (stored, 256, 256) or yi.shape != (256, 256):
+            raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}; expected ({stored}, 256, 256)")
+        x[i] = xi[:channels]
         if outputs == 3:
-            x[i] = xi
             y[i] = grasp_opt_labels(yi, np.load(dataset_dir / e["angle"]))
             continue
-        if xi.shape != (channels, 256, 256) or yi.shape != (256, 256):
-            raise ValueError(f"{e['input']}: shapes {xi.shape}, {yi.shape}; expected ({channels}, 256, 256)")
-        x[i] = xi
         if labels == "no-penalty":
             yi = np.full((256, 256), UNLABELLED, np.float32)
             for g in e["grasps"]:

@@ -194,6 +194,8 @@ def main() -> int:
                     help="train the first N epochs with the plain MSE, then with --loss")
     ap.add_argument("--labels", default="penalty", choices=list(dataset.LABELS))
     ap.add_argument("--outputs", type=int, default=1, choices=[1, 3], help="3: GRASP-OPT (angle maps)")
+    ap.add_argument("--channels", type=int, choices=[4, 7],
+                    help="input channels: 4 trains a depth model on a colour dataset (default: the dataset's)")
     ap.add_argument("--angle-weight", type=float, default=1.0, help="GRASP-OPT: weight of the angle MSE")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (one GPU per torchrun rank)")
     ap.add_argument("--val-fraction", type=float, default=0.05)
@@ -236,7 +238,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.time()
-    x, y, manifest, entries = dataset.load(args.data, args.limit, args.labels, args.outputs)
+    x, y, manifest, entries = dataset.load(args.data, args.limit, args.labels, args.outputs, args.channels)
     tr, va = dataset.split(len(x), args.val_fraction)
     if lead:
         print(f"{len(x)} scenes ({len(tr)} train, {len(va)} val), labels {args.labels}, loss {args.loss}, "
