@@ -206,11 +206,11 @@ impl SimConfig {
                 why: "must be in [0, 0.01) metres",
             });
         }
-        if !(0.0..=0.02).contains(&self.wall_overhang_m) {
+        if !(0.0..=crate::world::WALL_M).contains(&self.wall_overhang_m) {
             return Err(SimConfigError {
                 key: "wall_overhang_m",
                 value: self.wall_overhang_m.to_string(),
-                why: "must be in [0, 0.02] metres (at most the walls' thickness)",
+                why: "must be in [0, 0.02] metres (at most the walls' thickness, world::WALL_M)",
             });
         }
         positive("horizon_s", self.horizon_s)?;

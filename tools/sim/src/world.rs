@@ -23,7 +23,7 @@ use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::*;
 
 /// Bin wall thickness in the physics world, metres.
-const WALL_M: f32 = 0.02;
+pub(crate) const WALL_M: f32 = 0.02;
 
 /// Physical properties drawn per object (domain randomisation).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -446,7 +446,7 @@ mod tests {
             };
             build_world(&b, &[], &[], &cfg, 0.0)
         };
-        let overhanging = world(0.02);
+        let overhanging = world(WALL_M);
         assert_eq!(walls_at(&overhanging, in_front), ["floor"]);
         let flush = world(SimConfig::default().wall_overhang_m);
         assert!(walls_at(&flush, in_front).is_empty());
