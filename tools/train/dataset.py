@@ -18,7 +18,7 @@ import torch.nn.functional as F
 UNLABELLED = -100.0
 
 
-LABELS = ("penalty", "no-penalty", "original")
+LABELS = ("penalty", "no-penalty", "original", "original-no-penalty")
 # The original's rule for a success's label from the target's movement (dynamo_sim::grasp::
 # success_label): 1 - m below MAX_P_MOVE, 1 - MAX_P_MOVE below ZERO_LABEL_MOVEMENT, else 0.
 MAX_P_MOVE = 0.3
@@ -59,7 +59,9 @@ def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", o
     scored 1 (the thesis' "Dyn w/o PEN" ablation, with `--loss mse`); "original" is the
     original's preprocessing (`process_raw_files.py`), which also labels a timed-out push in
     contact (its `penetration`) by the target's movement as it labels a success, where the
-    thesis and the dataset label it 0: an experiment on label noise, not a shipped recipe.
+    thesis and the dataset label it 0: an experiment on label noise, not a shipped recipe;
+    "original-no-penalty" is the same without p_move (success and such a timeout score 1), the
+    thesis' w/o PEN ablation on the original's labels.
     """
     if labels not in LABELS:
         raise ValueError(f"labels {labels!r}: expected one of {LABELS}")
@@ -100,6 +102,11 @@ def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", o
                 if g["outcome"] == "timeout":
                     r, c = g["cell"]
                     yi[r, c] = success_label(g["movement"])
+        elif labels == "original-no-penalty":
+            yi = np.full((256, 256), UNLABELLED, np.float32)
+            for g in e["grasps"]:
+                r, c = g["cell"]
+                yi[r, c] = 1.0 if g["outcome"] in ("success", "timeout") else 0.0
         y[i] = yi
     return x, y, manifest, entries
 

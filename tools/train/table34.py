@@ -13,6 +13,9 @@ Steps, each skipped when its output is already there (a rerun after a crash resu
    (`--loss lymax --all-weight 0`, labels with p_move), Dyn w/ MSR (`--loss mse`), Dyn w/o PEN
    (`--loss mse --labels no-penalty`), `--parallel` of them at once (on one GPU they share
    it; on the CPU give each `--threads`), exported to OUT/models/METHOD.onnx;
+   `--label-rule original` trains all three on the original's preprocessing instead (a
+   timed-out push labelled like a success: `--labels original`, w/o PEN `original-no-penalty`),
+   an experiment on where the thesis' ablation gaps come from, not a shipped recipe;
 3. `dynamo eval --methods model,model-msr,model-no-penalty,seal,centroid` with the three
    files (`--model-file`) on every `--eval SEED:SCENES` set (default: the docs' three sets),
    into OUT/eval-SEED;
@@ -46,6 +49,8 @@ LEARNED = {
     "model-msr": ["--loss", "mse", "--labels", "penalty"],
     "model-no-penalty": ["--loss", "mse", "--labels", "no-penalty"],
 }
+# `--label-rule original`: each recipe's `--labels` replaced by the original's preprocessing.
+ORIGINAL_LABELS = {"penalty": "original", "no-penalty": "original-no-penalty"}
 TRAIN_SEED = 1_000_000
 DEFAULT_EVAL = ["9000000:260", "9100000:260", "9200000:2000"]
 
@@ -71,6 +76,15 @@ def run(cmd: list[str], log: Path) -> None:
         raise RuntimeError(f"exit {rc}: {' '.join(cmd)}\n" + "\n".join(tail))
 
 
+def recipe(method: str, label_rule: str) -> list[str]:
+    """train.py's recipe flags for a learned method under the thesis' or the original's labels."""
+    flags = list(LEARNED[method])
+    if label_rule == "original":
+        i = flags.index("--labels") + 1
+        flags[i] = ORIGINAL_LABELS[flags[i]]
+    return flags
+
+
 def train_all(args, data: Path, models_dir: Path) -> None:
     """Train the recipes whose ONNX file is missing, `--parallel` at a time."""
     train_py = Path(__file__).resolve().parent / "train.py"
@@ -87,7 +101,7 @@ def train_all(args, data: Path, models_dir: Path) -> None:
                    "--lr", str(args.lr), "--step", str(args.step), "--gamma", str(args.gamma),
                    "--device", args.device, "--threads", str(args.threads), "--seed", str(args.seed),
                    "--dynamo", str(args.dynamo), "--out", str(out),
-                   "--export", str(models_dir / f"{m}.onnx"), *LEARNED[m]]
+                   "--export", str(models_dir / f"{m}.onnx"), *recipe(m, args.label_rule)]
             log = out / "train.log"
             print("+", " ".join(cmd), flush=True)
             f = log.open("w")
@@ -129,7 +143,8 @@ def report(args, sets: list[tuple[int, int]]) -> str:
     head = " | ".join(f"seeds {s}.. ({n})" for s, n in sets)
     lines = [
         f"Table 3.4 reproduced: {args.scenes_label}, {args.epochs} epochs ({args.arch} width {args.width}, "
-        f"batch {args.batch}, lr {args.lr}, {args.device}); {args.grasps} grasps per scene and method.",
+        f"batch {args.batch}, lr {args.lr}, StepLR {args.step}/{args.gamma}, {args.device}, training seed {args.seed}, "
+        f"{args.label_rule}'s labels); {args.grasps} grasps per scene and method.",
         "",
         f"| method | thesis | {head} |",
         "|---|---:|" + "---:|" * len(sets),
@@ -171,6 +186,8 @@ def main() -> int:
     ap.add_argument("--step", type=int, default=4, help="StepLR period, epochs")
     ap.add_argument("--gamma", type=float, default=0.7)
     ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap.add_argument("--label-rule", default="thesis", choices=["thesis", "original"],
+                    help="original: label a timed-out push like a success, as the original's preprocessing")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per training run")
     ap.add_argument("--parallel", type=int, default=1, help="training runs at once")

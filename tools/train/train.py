@@ -14,7 +14,9 @@ the shipped recipe: docs/results/warm-start/). Labels (`--labels`): `penalty`, t
 (a success scores 1 - p_move); `no-penalty`, every success 1. The thesis' "Dyn w/o PEN"
 "further removes" the penalty from "Dyn w/ MSR": `--loss mse --labels no-penalty`.
 `original`: the original's preprocessing, which also scores a timed-out push in contact by the
-target's movement (label noise: an experiment, docs/results/label-noise/).
+target's movement (label noise: an experiment, docs/results/label-noise/);
+`original-no-penalty`, the same with every success and such a timeout 1 (w/o PEN on the
+original's labels, `table34.py --label-rule original`).
 
 GRASP-OPT (`--outputs 3`, a dataset generated with `--sim tools/sim/grasp_opt.toml`): the network
 also predicts roll and pitch offsets from the normal approach; the loss adds `--angle-weight`
