@@ -340,12 +340,18 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
             .count(),
         4
     );
-    // One grasp as a picture, at the first labelled pixel of a one-scene dataset.
+    // One grasp as a picture, at the first labelled pixel of a one-scene dataset whose
+    // attempt reached the physics (a push to trace).
     gen(&root.join("ds"), 1, 42, &[]);
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(root.join("ds/manifest.json")).unwrap())
             .unwrap();
-    let g = &m["entries"][0]["grasps"][0];
+    let g = m["entries"][0]["grasps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|g| g["steps"].as_u64().unwrap() > 0)
+        .expect("a pushed grasp in scene 42");
     let (u, v) = (
         g["pixel"][0].as_f64().unwrap(),
         g["pixel"][1].as_f64().unwrap(),
@@ -369,6 +375,21 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
         j["result"]["outcome"], g["outcome"],
         "show replays the labelled attempt"
     );
+    // The push at 60 Hz: every 4th 240 Hz step, in time order, with the target's position.
+    let traced = j["steps_traced"].as_u64().unwrap() as usize;
+    let trace = j["trace_60hz"].as_array().unwrap();
+    assert!(traced > 0, "{j}");
+    assert_eq!(trace.len(), traced.div_ceil(4), "{j}");
+    for w in trace.windows(2) {
+        let dt = w[1]["t_s"].as_f64().unwrap() - w[0]["t_s"].as_f64().unwrap();
+        assert!((dt - 1.0 / 60.0).abs() < 1e-4, "60 Hz samples: dt {dt}");
+    }
+    for s in trace {
+        let sd = s["s_deform"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&sd), "{s}");
+        assert!(s["force_n"].as_f64().unwrap() >= 0.0, "{s}");
+        assert_eq!(s["target_position_m"].as_array().unwrap().len(), 3, "{s}");
+    }
     assert_eq!(&std::fs::read(&png_path).unwrap()[1..4], b"PNG");
     let _ = std::fs::remove_dir_all(root);
 }

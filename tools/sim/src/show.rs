@@ -55,6 +55,8 @@ pub struct ShowResult {
     pub cell: (usize, usize),
     /// Scene seed drawn.
     pub scene_seed: u64,
+    /// The target's object id (its poses in `result.trace`).
+    pub target_id: u8,
     /// The angle between the executed approach and minus the normal, degrees.
     pub approach_tilt_deg: f32,
     /// Why the predicted approach was not used (`spread`, `tilt`), if it was not.
@@ -169,6 +171,7 @@ pub fn show(
         result,
         cell: (r, c),
         scene_seed: ep.scene_seed,
+        target_id: target,
         approach_tilt_deg,
         approach_fallback,
     })

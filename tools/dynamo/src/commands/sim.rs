@@ -383,6 +383,32 @@ fn gen(a: GenArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The push from first contact at the original's 60 Hz force-sample rate, for plotting
+/// outside: time, commanded and required force, S_deform, whether the force ramps, and the
+/// target's position (bin frame, metres).
+fn trace_60hz(
+    trace: &[dynamo_sim::grasp::TraceSample],
+    step_s: f32,
+    target_id: u8,
+) -> Vec<serde_json::Value> {
+    let stride = ((1.0 / 60.0) / step_s).round().max(1.0) as usize;
+    trace
+        .iter()
+        .step_by(stride)
+        .map(|s| {
+            let target = s.poses.iter().find(|p| p.0 == target_id).map(|p| p.1);
+            serde_json::json!({
+                "t_s": s.t_s,
+                "force_n": s.force_n,
+                "required_n": s.required_n,
+                "s_deform": s.s_deform,
+                "ramping": s.ramping,
+                "target_position_m": target,
+            })
+        })
+        .collect()
+}
+
 fn show(a: ShowArgs) -> Result<ExitCode> {
     let cfg = load_config(&a.config)?;
     let sim = a.sim.load()?;
@@ -416,6 +442,7 @@ fn show(a: ShowArgs) -> Result<ExitCode> {
                 "cell": [r.cell.0, r.cell.1],
                 "result": r.result,
                 "steps_traced": r.result.trace.len(),
+                "trace_60hz": trace_60hz(&r.result.trace, sim.step_s, r.target_id),
                 "approach_tilt_deg": r.approach_tilt_deg,
                 "approach_fallback": r.approach_fallback,
                 "out": a.out,
