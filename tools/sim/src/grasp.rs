@@ -50,8 +50,9 @@ use serde::Serialize;
 pub const MAX_P_MOVE: f32 = 0.3;
 /// Movement beyond which the original's labelling gives a success the label 0.
 pub const ZERO_LABEL_MOVEMENT: f32 = 0.8;
-/// Rate at which the original sampled the target's pose for the movement sum, Hz.
-const MOVEMENT_SAMPLE_HZ: f32 = 12.0;
+/// Rate at which the original sampled the target's pose for the movement sum, Hz (every 5th
+/// pose of its 60 Hz loop).
+pub const MOVEMENT_SAMPLE_HZ: f32 = 12.0;
 /// Rate of the original's force samples (its 60 Hz control loop), Hz.
 const FORCE_SAMPLE_HZ: f32 = 60.0;
 /// Window of the rolling mean in the oscillation test, force samples.
@@ -399,6 +400,31 @@ pub fn oscillates(force_60hz: &[f32], drop: f32) -> bool {
     interior.chain([last]).any(|g| g < -drop)
 }
 
+/// One term of the thesis' movement sum `m`: between two poses of the target 1/12 s apart,
+/// the translation (metres) plus `1 - |q0 . q1|` (unit quaternions, either sign).
+pub fn movement_term(t0: [f32; 3], q0: [f32; 4], t1: [f32; 3], q1: [f32; 4]) -> f32 {
+    let (t0, t1) = (Vec3::from_array(t0), Vec3::from_array(t1));
+    let (q0, q1) = (Quat::from_array(q0), Quat::from_array(q1));
+    (t1 - t0).length() + (1.0 - q1.dot(q0).abs())
+}
+
+/// The movement sum over a recorded pose track (x, y, z, then a unit quaternion, recorded at
+/// `pose_hz`), sampled at [`MOVEMENT_SAMPLE_HZ`] from the first pose as the original's
+/// preprocessing samples its `object_disp`.
+pub fn movement_of_track(poses: &[[f32; 7]], pose_hz: f32) -> f32 {
+    let every = (pose_hz / MOVEMENT_SAMPLE_HZ).round().max(1.0) as usize;
+    let pose = |p: &[f32; 7]| ([p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]]);
+    poses
+        .iter()
+        .step_by(every)
+        .zip(poses.iter().step_by(every).skip(1))
+        .map(|(a, b)| {
+            let ((t0, q0), (t1, q1)) = (pose(a), pose(b));
+            movement_term(t0, q0, t1, q1)
+        })
+        .sum()
+}
+
 /// The label of a success from the target's movement (the original's rule).
 pub fn success_label(movement: f32) -> f32 {
     if movement < MAX_P_MOVE {
@@ -595,7 +621,7 @@ pub fn execute(
         max_tilt = max_tilt.max(q.angle_between(initial_rot));
         if (step + 1) % movement_every == 0 {
             let (t0, q0) = last_pose;
-            movement += (t - t0).length() + (1.0 - q.dot(q0).abs());
+            movement += movement_term(t0.to_array(), q0.to_array(), t.to_array(), q.to_array());
             last_pose = (t, q);
         }
     }
