@@ -44,18 +44,7 @@ const ORIGINAL_LABELS: [(&str, [f64; 5]); 2] = [
 const ORIGINAL_LOOP_HZ: f32 = 60.0;
 
 fn tracks(dir: &std::path::Path) -> Vec<(String, bool, Vec<[f32; 7]>)> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| {
-            p.file_name()
-                .unwrap()
-                .to_string_lossy()
-                .starts_with("json_data_")
-        })
-        .collect();
-    files.sort();
-    files
+    common::original_grasp_files(dir)
         .into_iter()
         .map(|f| {
             let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap())

@@ -40,18 +40,7 @@ fn turned_axis(angles: [f64; 3]) -> [f32; 3] {
 
 fn recorded(dir: &std::path::Path) -> Vec<Recorded> {
     let mut out = Vec::new();
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| {
-            p.file_name()
-                .unwrap()
-                .to_string_lossy()
-                .starts_with("json_data_")
-        })
-        .collect();
-    files.sort();
-    for f in files {
+    for f in common::original_grasp_files(dir) {
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap())
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         let g = &v["grasp point"];

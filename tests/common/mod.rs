@@ -208,6 +208,23 @@ pub fn shared_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
 }
 
+/// The original simulator's recorded grasps in a shared scene folder
+/// (`data/dynamo-grasp-samples/scene*/json_data_*.json`), sorted by name.
+pub fn original_grasp_files(dir: &std::path::Path) -> Vec<PathBuf> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("json_data_")
+        })
+        .collect();
+    files.sort();
+    files
+}
+
 /// Settings that keep debug-build tests quick: few, small pre-rendered scenes.
 pub fn quick_scene_args() -> Vec<String> {
     vec!["--set".into(), "camera.scene_count=2".into()]
