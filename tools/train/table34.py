@@ -51,6 +51,7 @@ LEARNED = {
 }
 # `--label-rule original`: each recipe's `--labels` replaced by the original's preprocessing.
 ORIGINAL_LABELS = {"penalty": "original", "no-penalty": "original-no-penalty"}
+LABEL_RULES = {"thesis": "the thesis' labels", "original": "the original's labels"}
 TRAIN_SEED = 1_000_000
 DEFAULT_EVAL = ["9000000:260", "9100000:260", "9200000:2000"]
 
@@ -144,7 +145,7 @@ def report(args, sets: list[tuple[int, int]]) -> str:
     lines = [
         f"Table 3.4 reproduced: {args.scenes_label}, {args.epochs} epochs ({args.arch} width {args.width}, "
         f"batch {args.batch}, lr {args.lr}, StepLR {args.step}/{args.gamma}, {args.device}, training seed {args.seed}, "
-        f"{args.label_rule}'s labels); {args.grasps} grasps per scene and method.",
+        f"{LABEL_RULES[args.label_rule]}); {args.grasps} grasps per scene and method.",
         "",
         f"| method | thesis | {head} |",
         "|---|---:|" + "---:|" * len(sets),
@@ -186,7 +187,7 @@ def main() -> int:
     ap.add_argument("--step", type=int, default=4, help="StepLR period, epochs")
     ap.add_argument("--gamma", type=float, default=0.7)
     ap.add_argument("--seed", type=int, default=0, help="training seed")
-    ap.add_argument("--label-rule", default="thesis", choices=["thesis", "original"],
+    ap.add_argument("--label-rule", default="thesis", choices=list(LABEL_RULES),
                     help="original: label a timed-out push like a success, as the original's preprocessing")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per training run")
