@@ -91,22 +91,19 @@ def load(dataset_dir: Path, limit: int | None = None, labels: str = "penalty", o
         if outputs == 3:
             y[i] = grasp_opt_labels(yi, np.load(dataset_dir / e["angle"]))
             continue
-        if labels == "no-penalty":
+        if labels in ("no-penalty", "original-no-penalty"):
+            # Every grasp 1 or 0: the original's rule also counts a timed-out push in.
+            positive = ("success",) if labels == "no-penalty" else ("success", "timeout")
             yi = np.full((256, 256), UNLABELLED, np.float32)
             for g in e["grasps"]:
                 r, c = g["cell"]
-                yi[r, c] = 1.0 if g["outcome"] == "success" else 0.0
+                yi[r, c] = 1.0 if g["outcome"] in positive else 0.0
         elif labels == "original":
             yi = yi.copy()
             for g in e["grasps"]:
                 if g["outcome"] == "timeout":
                     r, c = g["cell"]
                     yi[r, c] = success_label(g["movement"])
-        elif labels == "original-no-penalty":
-            yi = np.full((256, 256), UNLABELLED, np.float32)
-            for g in e["grasps"]:
-                r, c = g["cell"]
-                yi[r, c] = 1.0 if g["outcome"] in ("success", "timeout") else 0.0
         y[i] = yi
     return x, y, manifest, entries
 

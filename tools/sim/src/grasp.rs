@@ -54,7 +54,7 @@ pub const ZERO_LABEL_MOVEMENT: f32 = 0.8;
 /// pose of its 60 Hz loop).
 pub const MOVEMENT_SAMPLE_HZ: f32 = 12.0;
 /// Rate of the original's force samples (its 60 Hz control loop), Hz.
-const FORCE_SAMPLE_HZ: f32 = 60.0;
+pub const FORCE_SAMPLE_HZ: f32 = 60.0;
 /// Window of the rolling mean in the oscillation test, force samples.
 const OSCILLATION_WINDOW: usize = 10;
 
@@ -400,6 +400,11 @@ pub fn oscillates(force_60hz: &[f32], drop: f32) -> bool {
     interior.chain([last]).any(|g| g < -drop)
 }
 
+/// Physics steps of `step_s` seconds between two samples taken at `rate_hz` (at least 1).
+pub fn steps_per_sample(step_s: f32, rate_hz: f32) -> usize {
+    ((1.0 / rate_hz) / step_s).round().max(1.0) as usize
+}
+
 /// One term of the thesis' movement sum `m`: between two poses of the target 1/12 s apart,
 /// the translation (metres) plus `1 - |q0 . q1|` (unit quaternions, either sign).
 pub fn movement_term(t0: [f32; 3], q0: [f32; 4], t1: [f32; 3], q1: [f32; 4]) -> f32 {
@@ -412,7 +417,7 @@ pub fn movement_term(t0: [f32; 3], q0: [f32; 4], t1: [f32; 3], q1: [f32; 4]) -> 
 /// `pose_hz`), sampled at [`MOVEMENT_SAMPLE_HZ`] from the first pose as the original's
 /// preprocessing samples its `object_disp`.
 pub fn movement_of_track(poses: &[[f32; 7]], pose_hz: f32) -> f32 {
-    let every = (pose_hz / MOVEMENT_SAMPLE_HZ).round().max(1.0) as usize;
+    let every = steps_per_sample(1.0 / pose_hz, MOVEMENT_SAMPLE_HZ);
     let pose = |p: &[f32; 7]| ([p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]]);
     poses
         .iter()
@@ -506,8 +511,8 @@ pub fn execute(
     let mut window =
         vec![(phys.world.bodies[target_body].translation(), initial_rot); cfg.rest_steps];
     let move_angle = cfg.move_threshold_deg.to_radians();
-    let movement_every = ((1.0 / MOVEMENT_SAMPLE_HZ) / cfg.step_s).round().max(1.0) as usize;
-    let force_every = ((1.0 / FORCE_SAMPLE_HZ) / cfg.step_s).round().max(1.0) as usize;
+    let movement_every = steps_per_sample(cfg.step_s, MOVEMENT_SAMPLE_HZ);
+    let force_every = steps_per_sample(cfg.step_s, FORCE_SAMPLE_HZ);
     let mut last_pose = window[0];
     let mut movement = 0.0f32;
     let mut max_tilt = 0.0f32;

@@ -391,10 +391,10 @@ fn trace_60hz(
     step_s: f32,
     target_id: u8,
 ) -> Vec<serde_json::Value> {
-    let stride = ((1.0 / 60.0) / step_s).round().max(1.0) as usize;
+    use dynamo_sim::grasp::{steps_per_sample, FORCE_SAMPLE_HZ};
     trace
         .iter()
-        .step_by(stride)
+        .step_by(steps_per_sample(step_s, FORCE_SAMPLE_HZ))
         .map(|s| {
             let target = s.poses.iter().find(|p| p.0 == target_id).map(|p| p.1);
             serde_json::json!({
