@@ -616,6 +616,11 @@ pub struct ClusterConfig {
     pub max_candidates: usize,
     /// Candidates with a seal score below this are dropped (0 keeps all).
     pub min_seal_score: f32,
+    /// A learned model's map loses every cell whose analytic seal quality (the `seal`
+    /// scorer's map: S_deform times the gravity-wrench resistance) is below this before
+    /// selection: the thesis (3.4) filters out "grasp points that offer inadequate air seals
+    /// and wrench resistance based on DexNet's output" at execution. 0 turns it off.
+    pub seal_filter_min: f32,
     /// How candidates are taken from the `seal` scorer's map: `best-first` (DexNet 3.0's
     /// policy: grasps ranked by predicted quality, best first) or `clusters` (the DYNAMO-GRASP
     /// post-processing the model's maps always get).
@@ -665,6 +670,7 @@ impl Default for ClusterConfig {
             min_samples: 5,
             max_candidates: 8,
             min_seal_score: 0.0,
+            seal_filter_min: 0.0,
             seal_selection: Selection::BestFirst,
             best_first_separation_cells: 7.0,
             approach: ApproachSource::Predicted,
@@ -1118,6 +1124,13 @@ impl Config {
             return Err(invalid(
                 "cluster.min_seal_score",
                 k.min_seal_score,
+                "must be in [0, 1]",
+            ));
+        }
+        if !(k.seal_filter_min >= 0.0 && k.seal_filter_min <= 1.0) {
+            return Err(invalid(
+                "cluster.seal_filter_min",
+                k.seal_filter_min,
                 "must be in [0, 1]",
             ));
         }

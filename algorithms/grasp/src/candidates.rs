@@ -10,11 +10,14 @@
 //! DYNAMO-GRASP's approach where a turned one cannot be executed.
 
 use crate::approach::{predicted_approach, AngleLimits};
-use crate::normals::normal_at;
-use crate::seal::{seal_score, seal_score_along, SealParams};
+use crate::normals::{normal_at, NormalMap};
+use crate::scorer::scorer_code;
+use crate::seal::{seal_quality, seal_score, seal_score_along, target_centroid, SealParams};
 use crate::selection::{selection_for, RankedPick, Selector};
 use dynamo_contract::{CropTensor, GraspCandidate, GRID, GRID_CELLS};
-use dynamo_rt_config::{ApproachSource, ClusterConfig, InferConfig, ToolConfig};
+use dynamo_rt_config::{
+    ApproachSource, ClusterConfig, InferConfig, Scorer as ScorerKind, ToolConfig,
+};
 
 /// How far (cells) to look for a valid target cell when a candidate falls on a hole.
 const HOLE_SEARCH_CELLS: i32 = 6;
@@ -148,6 +151,87 @@ pub struct CandidateStep {
     cfg: ClusterConfig,
     seal: SealParams,
     normal_radius_m: f32,
+    seal_filter: Option<SealFilter>,
+}
+
+/// Most cells below the DBSCAN threshold the seal filter scores, best first, looking for the
+/// one the selection falls back to when no cell at or above the threshold seals: a bound on
+/// the cluster stage's time (each costs one S_deform, about 1 us).
+pub const SEAL_FILTER_FALLBACK_CELLS: usize = 2048;
+
+/// `cluster.seal_filter_min`: a learned model's map without the cells whose analytic seal
+/// quality (the `seal` scorer's value, [`seal_quality`]) is below the threshold, scored
+/// lazily. The selection only ever uses the cells at or above `cluster.threshold` (the
+/// DBSCAN input) or, when none of those survives, the best surviving cell; so only those
+/// are scored, which gives the selection of the fully filtered map at a fraction of the
+/// seal map's cost. Buffers are allocated at start-up when the filter is on.
+struct SealFilter {
+    min_quality: f32,
+    normals: NormalMap,
+    filtered: Vec<f32>,
+    /// Target cells below the threshold, sorted best first for the fallback.
+    below: Vec<u32>,
+}
+
+impl SealFilter {
+    fn new(min_quality: f32) -> Self {
+        Self {
+            min_quality,
+            normals: NormalMap::new(),
+            filtered: vec![0.0; GRID_CELLS],
+            below: Vec::with_capacity(GRID_CELLS),
+        }
+    }
+
+    /// The map `map` (target cells of `t`) with the cells that fail the filter set to 0.
+    fn apply(
+        &mut self,
+        t: &CropTensor,
+        map: &[f32],
+        threshold: f32,
+        seal: &SealParams,
+        normal_radius_m: f32,
+    ) -> &[f32] {
+        self.normals.compute_tables(t);
+        let com = target_centroid(&self.normals);
+        let normals = &self.normals;
+        let passes = |cell: usize| {
+            normals
+                .fit_normal(t, cell, normal_radius_m)
+                .is_some_and(|n| seal_quality(t, normals, cell, n, com, seal) >= self.min_quality)
+        };
+        self.filtered.fill(0.0);
+        self.below.clear();
+        let mut any_above = false;
+        for (cell, &score) in map.iter().enumerate().take(GRID_CELLS) {
+            if score <= 0.0 || !is_target_surface(t, cell) {
+                continue;
+            }
+            if score >= threshold {
+                if passes(cell) {
+                    self.filtered[cell] = score;
+                    any_above = true;
+                }
+            } else {
+                self.below.push(cell as u32);
+            }
+        }
+        if !any_above {
+            // Best first, ties in row-major order (the selection's argmax rule).
+            self.below.sort_unstable_by(|&a, &b| {
+                map[b as usize].total_cmp(&map[a as usize]).then(a.cmp(&b))
+            });
+            if let Some(&cell) = self
+                .below
+                .iter()
+                .take(SEAL_FILTER_FALLBACK_CELLS)
+                .find(|&&cell| passes(cell as usize))
+            {
+                self.filtered[cell as usize] = map[cell as usize];
+            }
+        }
+        &self.filtered
+    }
 }
 
 impl CandidateStep {
@@ -158,6 +242,7 @@ impl CandidateStep {
             cfg: cfg.clone(),
             seal: SealParams::new(infer, tool),
             normal_radius_m: infer.normal_radius_m as f32,
+            seal_filter: (cfg.seal_filter_min > 0.0).then(|| SealFilter::new(cfg.seal_filter_min)),
         }
     }
 
@@ -178,11 +263,15 @@ impl CandidateStep {
         map_count: u32,
         out: &mut [GraspCandidate],
     ) -> usize {
-        let picks = self.selector.rank_with(
-            selection_for(&self.cfg, scorer),
-            &maps[..GRID_CELLS],
-            t.channel(3),
-        );
+        let mut map = &maps[..GRID_CELLS];
+        if let Some(filter) = self.seal_filter.as_mut() {
+            if scorer == scorer_code(ScorerKind::Model) {
+                map = filter.apply(t, map, self.cfg.threshold, &self.seal, self.normal_radius_m);
+            }
+        }
+        let picks = self
+            .selector
+            .rank_with(selection_for(&self.cfg, scorer), map, t.channel(3));
         let angles = (map_count >= 3
             && maps.len() >= 3 * GRID_CELLS
             && self.cfg.approach == ApproachSource::Predicted)

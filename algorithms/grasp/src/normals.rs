@@ -126,6 +126,19 @@ impl NormalMap {
 
     /// Compute normals for every target cell with a fit radius of `radius_m`.
     pub fn compute(&mut self, t: &CropTensor, radius_m: f32) {
+        self.compute_tables(t);
+        for cell in 0..GRID_CELLS {
+            if let Some(n) = self.fit_normal(t, cell, radius_m) {
+                self.normals[cell] = n;
+                self.has_normal[cell] = 1;
+            }
+        }
+    }
+
+    /// Build only the summed-area tables of `t` (no normal is stored: [`Self::get`] answers
+    /// `None` until [`Self::compute`]); [`Self::fit_normal`] then fits single cells in O(1),
+    /// for callers that need a few cells' normals and not the whole map.
+    pub fn compute_tables(&mut self, t: &CropTensor) {
         let w = GRID + 1;
         // Moments relative to a reference point keep the f64 sums well conditioned.
         let reference = reference_point(t);
@@ -144,26 +157,26 @@ impl NormalMap {
                 }
             }
         }
-        for cell in 0..GRID_CELLS {
-            self.has_normal[cell] = 0;
-            if !is_surface(t, cell) {
-                continue;
-            }
-            let (r, c) = (cell / GRID, cell % GRID);
-            let p = t.point(cell);
-            let half =
-                ((radius_m / cell_size_m(t, p[2])).round() as usize).clamp(MIN_HALF, MAX_HALF);
-            let (r0, r1) = (r.saturating_sub(half), (r + half + 1).min(GRID));
-            let (c0, c1) = (c.saturating_sub(half), (c + half + 1).min(GRID));
-            let s = self.window_moments(r0, c0, r1, c1);
-            if s[0] < MIN_POINTS {
-                continue;
-            }
-            if let Some(n) = smallest_eigenvector(covariance(&s)) {
-                self.normals[cell] = toward_camera(n, p);
-                self.has_normal[cell] = 1;
-            }
+        self.has_normal.fill(0);
+    }
+
+    /// The normal of one cell of the tensor the tables were built on (camera-facing unit
+    /// vector), from the target points of a window of about `radius_m`; `None` off the
+    /// target surface or where the points fit no plane.
+    pub fn fit_normal(&self, t: &CropTensor, cell: usize, radius_m: f32) -> Option<[f32; 3]> {
+        if !is_surface(t, cell) {
+            return None;
         }
+        let (r, c) = (cell / GRID, cell % GRID);
+        let p = t.point(cell);
+        let half = ((radius_m / cell_size_m(t, p[2])).round() as usize).clamp(MIN_HALF, MAX_HALF);
+        let (r0, r1) = (r.saturating_sub(half), (r + half + 1).min(GRID));
+        let (c0, c1) = (c.saturating_sub(half), (c + half + 1).min(GRID));
+        let s = self.window_moments(r0, c0, r1, c1);
+        if s[0] < MIN_POINTS {
+            return None;
+        }
+        smallest_eigenvector(covariance(&s)).map(|n| toward_camera(n, p))
     }
 
     /// Moment sums of the target surface points in rows `r0..r1`, columns `c0..c1`, about
@@ -178,7 +191,8 @@ impl NormalMap {
         s
     }
 
-    /// The point the moments of the last [`Self::compute`] are taken about.
+    /// The point the moments of the last [`Self::compute`] (or [`Self::compute_tables`]) are
+    /// taken about.
     pub fn reference(&self) -> [f32; 3] {
         self.reference
     }

@@ -441,18 +441,41 @@ pub fn seal_force_n(s_deform: f32) -> Option<(f32, f32)> {
 /// The seal scorer's map: S_deform times the gravity-wrench resistance at every target cell
 /// with a normal; 0 elsewhere. `normals` must have been computed on `t`.
 pub fn seal_map(t: &CropTensor, normals: &NormalMap, params: &SealParams, out: &mut [f32]) {
-    let all = normals.window_moments(0, 0, GRID, GRID);
-    let com = plane_from_moments(&all, normals.reference())
-        .map(|(c, _)| [c[0] as f32, c[1] as f32, c[2] as f32]);
+    let com = target_centroid(normals);
     for (cell, o) in out.iter_mut().enumerate().take(GRID_CELLS) {
-        *o = match (normals.get(cell), com) {
-            (Some(n), Some(com)) if is_target_surface(t, cell) => {
-                let p = t.point(cell);
-                let s = seal_score_with(t, p, n, params, FitMoments::Tables(normals));
-                s * wrench_resistance(p, scale(n, -1.0), com, params.wrench_mass_kg)
-            }
-            _ => 0.0,
+        *o = match normals.get(cell) {
+            Some(n) => seal_quality(t, normals, cell, n, com, params),
+            None => 0.0,
         };
+    }
+}
+
+/// The centroid of the target's surface points (the wrench model's centre of mass) from
+/// `normals`' tables, or `None` with fewer than three points.
+pub fn target_centroid(normals: &NormalMap) -> Option<[f32; 3]> {
+    let all = normals.window_moments(0, 0, GRID, GRID);
+    plane_from_moments(&all, normals.reference())
+        .map(|(c, _)| [c[0] as f32, c[1] as f32, c[2] as f32])
+}
+
+/// One cell's value of [`seal_map`]: S_deform along minus the normal `n` (fits from
+/// `normals`' tables) times the gravity-wrench resistance about `com`; 0 off the target or
+/// without a centroid.
+pub fn seal_quality(
+    t: &CropTensor,
+    normals: &NormalMap,
+    cell: usize,
+    n: [f32; 3],
+    com: Option<[f32; 3]>,
+    params: &SealParams,
+) -> f32 {
+    match com {
+        Some(com) if is_target_surface(t, cell) => {
+            let p = t.point(cell);
+            let s = seal_score_with(t, p, n, params, FitMoments::Tables(normals));
+            s * wrench_resistance(p, scale(n, -1.0), com, params.wrench_mass_kg)
+        }
+        _ => 0.0,
     }
 }
 
