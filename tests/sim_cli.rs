@@ -272,6 +272,34 @@ fn model_file_replaces_an_ablations_model_on_the_same_scenes_and_noise() {
 }
 
 #[test]
+fn the_seal_filter_is_stated_in_the_table_and_leaves_the_baselines_picks_alone() {
+    // `cluster.seal_filter_min` filters a learned model's map only: centroid decides and
+    // scores exactly as without it, and eval.md names the setting (and names none without).
+    let root = tmpdir("seal-filter");
+    let (plain, filtered) = (root.join("plain"), root.join("filtered"));
+    let text = eval_3_scenes("centroid,model", "9000000", &[], &plain);
+    assert!(!text.contains("Settings other than"), "{text}");
+    let text = eval_3_scenes(
+        "centroid,model",
+        "9000000",
+        &["--set", "cluster.seal_filter_min=0.1"],
+        &filtered,
+    );
+    assert!(
+        text.contains(
+            "Settings other than the built-in defaults: `cluster.seal_filter_min = 0.1`."
+        ),
+        "{text}"
+    );
+    let md = std::fs::read_to_string(filtered.join("eval.md")).unwrap();
+    assert!(md.contains("`cluster.seal_filter_min = 0.1`"), "{md}");
+    let (a, b) = (attempts_by_method(&plain), attempts_by_method(&filtered));
+    assert_eq!(a["centroid"].len(), 6);
+    assert_eq!(a["centroid"], b["centroid"]);
+    let _ = std::fs::remove_dir_all(root);
+}
+
+#[test]
 fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     let root = tmpdir("eval");
     let out = root.join("ev");

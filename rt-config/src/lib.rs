@@ -767,6 +767,26 @@ impl Config {
         toml::to_string_pretty(self).expect("config serialises")
     }
 
+    /// The keys whose values differ from `base`'s, as `key = value` (TOML), in key order:
+    /// what a report states about the settings it ran with
+    /// (`Config::default()` for the built-in defaults).
+    pub fn changed_from(&self, base: &Config) -> Vec<String> {
+        // A stage without a table has the default settings: compare tables key by key.
+        let (mut now, mut was) = (self.clone(), base.clone());
+        let names: Vec<String> = self
+            .stages
+            .0
+            .keys()
+            .chain(base.stages.0.keys())
+            .cloned()
+            .collect();
+        for name in names {
+            now.stages.0.insert(name.clone(), self.stages.get(&name));
+            was.stages.0.insert(name.clone(), base.stages.get(&name));
+        }
+        changed_settings(&now, &was)
+    }
+
     /// Check every value; the first problem is returned, naming key and value.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.validate_with_cpus(available_cpus())
@@ -1265,6 +1285,55 @@ fn apply_set(doc: &mut toml::Table, set: &str) -> Result<(), ConfigError> {
     Ok(())
 }
 
+/// The keys of two serialisable settings structs whose values differ, as `key = value`
+/// (values in TOML syntax, tables flattened to dotted keys), in key order; a key present in
+/// only one of them counts as changed.
+pub fn changed_settings<T: Serialize>(value: &T, base: &T) -> Vec<String> {
+    fn flatten(
+        prefix: &str,
+        v: &toml::Value,
+        out: &mut std::collections::BTreeMap<String, String>,
+    ) {
+        match v {
+            toml::Value::Table(t) => {
+                for (k, v) in t {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    flatten(&key, v, out);
+                }
+            }
+            // f32 settings read as they were written (0.1, not 0.10000000149011612).
+            toml::Value::Float(f) if (*f as f32) as f64 == *f => {
+                out.insert(prefix.to_string(), format!("{:?}", *f as f32));
+            }
+            other => {
+                out.insert(prefix.to_string(), other.to_string());
+            }
+        }
+    }
+    let table = |x: &T| {
+        let mut out = std::collections::BTreeMap::new();
+        if let Ok(v) = toml::Value::try_from(x) {
+            flatten("", &v, &mut out);
+        }
+        out
+    };
+    let (now, was) = (table(value), table(base));
+    let mut keys: Vec<&String> = now.keys().chain(was.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter()
+        .filter(|k| now.get(*k) != was.get(*k))
+        .map(|k| match now.get(k) {
+            Some(v) => format!("{k} = {v}"),
+            None => format!("{k} (unset)"),
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1359,5 +1428,24 @@ mod tests {
     fn bad_enum_value_is_named() {
         let e = err_text("[infer]\nscorer = \"magic\"\n");
         assert!(e.contains("magic"), "{e}");
+    }
+
+    #[test]
+    fn changed_from_lists_exactly_the_overridden_keys() {
+        let base = Config::default();
+        assert!(base.changed_from(&base).is_empty());
+        let cfg = Config::from_toml_str(
+            "[cluster]\nseal_filter_min = 0.1\n[infer]\nscorer = \"seal\"\n[stages.cluster]\nbudget_us = 8000\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(
+            cfg.changed_from(&base),
+            [
+                "cluster.seal_filter_min = 0.1",
+                "infer.scorer = \"seal\"",
+                "stages.cluster.budget_us = 8000",
+            ]
+        );
     }
 }

@@ -203,6 +203,9 @@ pub struct EvalPlan {
     /// (`dynamo eval --model-file model-msr=runs/msr/model.onnx`): how retrained ablations
     /// are evaluated on the same scenes and noise as the built-in ones.
     pub model_files: Vec<(&'static str, String)>,
+    /// The settings that differ from the built-in defaults, as `key = value` (pipeline
+    /// configuration, then `sim.` keys): eval.md states them, so a table says what it ran.
+    pub settings: Vec<String>,
 }
 
 impl EvalPlan {
@@ -613,7 +616,14 @@ pub fn markdown(plan: &EvalPlan, rows: &[MethodSummary]) -> String {
     for (key, file) in &plan.model_files {
         s.push_str(&format!("`{key}` runs the model in `{file}`.\n"));
     }
-    if !plan.model_files.is_empty() {
+    if !plan.settings.is_empty() {
+        let list: Vec<String> = plan.settings.iter().map(|k| format!("`{k}`")).collect();
+        s.push_str(&format!(
+            "Settings other than the built-in defaults: {}.\n",
+            list.join(", ")
+        ));
+    }
+    if !plan.model_files.is_empty() || !plan.settings.is_empty() {
         s.push('\n');
     }
     let first = rows.first().map_or("", |r| r.name);
@@ -764,6 +774,7 @@ mod tests {
             protocol: Protocol::Decision,
             vlm: None,
             model_files: Vec::new(),
+            settings: Vec::new(),
         };
         let scene = |index: usize, proposed: usize, outcomes: [Outcome; 2]| SceneEval {
             index,

@@ -557,6 +557,15 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             false => None,
         },
         model_files,
+        settings: cfg
+            .changed_from(&dynamo_rt_config::Config::default())
+            .into_iter()
+            .chain(
+                dynamo_rt_config::changed_settings(&sim, &SimConfig::default())
+                    .into_iter()
+                    .map(|k| format!("sim.{k}")),
+            )
+            .collect(),
     };
     let progress = Progress::new(a.scenes, "scenes", a.run.quiet);
     let t0 = Instant::now();
