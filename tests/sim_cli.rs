@@ -422,6 +422,52 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
     let _ = std::fs::remove_dir_all(root);
 }
 
+/// `sim show --json` of one grasp of scene `seed` at pixel (u, v), with `extra` arguments.
+fn show_json(seed: &str, (u, v): (&str, &str), extra: &[&str], png: &Path) -> serde_json::Value {
+    let mut args = vec!["sim", "show", "--seed", seed, "--point", u, v, "--json"];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--out", png.to_str().unwrap()]);
+    serde_json::from_str(&run_ok(&args)).unwrap()
+}
+
+#[test]
+fn the_originals_first_contact_judgement_fails_a_push_that_only_seals_later() {
+    // A grasp of the 50-scene mix (docs/simulator.md, deviations): the cup first touches
+    // where nothing seals (S_deform 0) and the contact becomes sealable as the push goes on.
+    // The thesis' continuous judgement seals it; the original's, from the first contact
+    // only, never asks for a force it can reach and times out.
+    let root = tmpdir("judgement");
+    let sim = root.join("first-contact.toml");
+    std::fs::write(&sim, "[sim]\nseal_judgement = \"first-contact\"\n").unwrap();
+    let png = root.join("show.png");
+    let point = ("320.26678", "295.88168");
+    let continuous = show_json("3000000", point, &[], &png);
+    let first = show_json("3000000", point, &["--sim", sim.to_str().unwrap()], &png);
+    let trace = |j: &serde_json::Value| j["trace_60hz"].as_array().unwrap().clone();
+    let s_at = |j: &serde_json::Value, i: usize| trace(j)[i]["s_deform"].as_f64().unwrap();
+    assert_eq!(continuous["result"]["outcome"], "success", "{continuous}");
+    assert_eq!(first["result"]["outcome"], "timeout", "{first}");
+    assert!(
+        s_at(&continuous, 0) <= 0.1 && s_at(&first, 0) <= 0.1,
+        "the first contact cannot seal"
+    );
+    // Continuous: it sealed on a sealable contact. First contact: no force was ever asked.
+    assert!(
+        continuous["result"]["s_deform"].as_f64().unwrap() > 0.1,
+        "{continuous}"
+    );
+    assert!(trace(&first)
+        .iter()
+        .all(|t| t["required_n"].as_f64().unwrap() == 0.0));
+    assert!(
+        trace(&first)
+            .iter()
+            .any(|t| t["s_deform"].as_f64().unwrap() > 0.1),
+        "the contact does become sealable under the frozen judgement too"
+    );
+    let _ = std::fs::remove_dir_all(root);
+}
+
 #[test]
 fn angle_trials_label_the_best_approach_and_show_draws_the_predicted_one() {
     let root = tmpdir("angles");

@@ -70,6 +70,13 @@ pub struct SimConfig {
     pub wall_overhang_m: f32,
     /// Largest execution time from first contact, seconds (timeout = failure).
     pub horizon_s: f32,
+    /// When the seal's required force is judged: `continuous` (the thesis, 3.4: S_deform and
+    /// f_grasp at every step from the cup's current contact), or `first-contact` (the
+    /// original's code: f_grasp once, from S_deform where the cup first touches, as its
+    /// gripper camera measures S at the pre-grasp pose; the push then succeeds once the force
+    /// reaches it while the current contact still seals, S_deform > 0.1, its
+    /// `gripper_score` test).
+    pub seal_judgement: SealJudgement,
     /// The original's oscillation test: the force sampled at 60 Hz, a rolling mean over 10
     /// samples, fails when it falls faster than this, newtons per sample.
     pub oscillation_drop_n: f32,
@@ -102,6 +109,16 @@ pub struct SimConfig {
     pub angle_tilt_deg: f32,
 }
 
+/// When a push's required seal force is judged ([`SimConfig::seal_judgement`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SealJudgement {
+    /// From the current contact at every step (the thesis).
+    Continuous,
+    /// Once, from the first contact (the original's code).
+    FirstContact,
+}
+
 impl Default for SimConfig {
     fn default() -> Self {
         Self {
@@ -126,6 +143,7 @@ impl Default for SimConfig {
             cup_wall_allowance_m: 0.002,
             wall_overhang_m: 0.0,
             horizon_s: 3.0,
+            seal_judgement: SealJudgement::Continuous,
             oscillation_drop_n: 0.8,
             mass_jitter: 0.0,
             friction_range: [0.2, 0.2],

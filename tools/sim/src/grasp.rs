@@ -31,10 +31,11 @@
 //! Reachability (the reach stage's IK, joint limits, arm and tool vs the pod) is checked by
 //! the caller before physics, with the pipeline's own planner.
 
-use crate::config::SimConfig;
+use crate::config::{SealJudgement, SimConfig};
 use crate::world::{build_world, PhysicsScene, SettledScene};
 use dynamo_grasp::seal::{
     deform_score, seal_force_n, tangent_basis, RimContact, RimSurface, SealParams,
+    MIN_SEALABLE_SCORE,
 };
 use dynamo_rt_config::{Config, ToolConfig};
 use rand::SeedableRng;
@@ -522,6 +523,9 @@ pub fn execute(
     let mut samples = Vec::new();
     let mut s_deform = 0.0f32;
     let horizon = cfg.horizon_steps();
+    // The force a seal needs at score `s` (this attempt's noise draw), None if no force seals.
+    let seal_force = |s: f32| seal_force_n(s).map(|(mean, sd)| (mean + force_noise * sd).max(0.5));
+    let mut first_contact_force: Option<Option<f32>> = None;
     let end =
         |outcome: Outcome, movement: f32, tilt: f32, s: f32, f: f32, steps: usize, samples| {
             GraspResult {
@@ -563,7 +567,14 @@ pub fn execute(
             max_height_m: 2.0 * rig.seal.cup_height_m,
         };
         s_deform = deform_score(&mut surface, contact.to_array(), v.to_array(), &rig.seal);
-        let required = seal_force_n(s_deform).map(|(mean, sd)| (mean + force_noise * sd).max(0.5));
+        let required = match cfg.seal_judgement {
+            SealJudgement::Continuous => seal_force(s_deform),
+            // The first contact's force, while the current contact still seals.
+            SealJudgement::FirstContact => {
+                let first = *first_contact_force.get_or_insert(seal_force(s_deform));
+                first.filter(|_| s_deform > MIN_SEALABLE_SCORE)
+            }
+        };
         // Is the target moving? Judged over a window of steps, so contact jitter against a
         // wall is not "moving".
         let b = &phys.world.bodies[target_body];
