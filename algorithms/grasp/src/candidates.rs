@@ -8,6 +8,10 @@
 //! and S_deform is measured along that v; each turned candidate is repeated with the normal
 //! approach after all others (while there is room), so the reach stage falls back to
 //! DYNAMO-GRASP's approach where a turned one cannot be executed.
+//!
+//! With `cluster.seal_filter_min` on, a learned model's map first loses the cells whose
+//! analytic seal quality is below it (the thesis' DexNet filter at execution; `SealFilter`
+//! scores only the cells the selection can use).
 
 use crate::approach::{predicted_approach, AngleLimits};
 use crate::normals::{normal_at, NormalMap};

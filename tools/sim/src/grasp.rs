@@ -18,7 +18,10 @@
 //!      a free object is shoved along at about the commanded 0.15 m/s with the force it takes;
 //!      once the target has not moved over the last `rest_steps` steps (supported), the force
 //!      ramps at `ramp_n_per_s` until it reaches F(S_deform) + the attempt's noise (seal
-//!      formed), or the target moves again (back to velocity control);
+//!      formed), or the target moves again (back to velocity control); with
+//!      `sim.seal_judgement = "first-contact"` (the original's code) F is judged once, from
+//!      the first contact's S_deform, and the seal forms only while the current S_deform is
+//!      above 0.1;
 //!    - losing the centre-line contact is `LostContact`; the horizon is `Timeout`;
 //! 4. a seal with a force trace that drops faster than the original's oscillation test
 //!    allows is `Oscillation`; otherwise `Success`, labelled with the original's rule on the
