@@ -6,6 +6,9 @@ thesis' order holds.
     python tools/train/table34.py --scenes 6000 --epochs 200 --batch 128 --lr 5e-4 \\
         --device cuda --parallel 3 --out runs/table34-gpu          # one GPU, three runs on it
 
+    python tools/train/table34.py --data data/train2000 --models runs/t34-orig/models \\
+        --eval-set cluster.seal_filter_min=0.1 --out runs/t34-orig-filter   # models as they are
+
 Steps, each skipped when its output is already there (a rerun after a crash resumes):
 1. `dynamo sim gen --scenes N --seed 1000000` into OUT/data (or `--data DIR`, an existing
    dataset);
@@ -16,9 +19,11 @@ Steps, each skipped when its output is already there (a rerun after a crash resu
    `--label-rule original` trains all three on the original's preprocessing instead (a
    timed-out push labelled like a success: `--labels original`, w/o PEN `original-no-penalty`),
    an experiment on where the thesis' ablation gaps come from, not a shipped recipe;
+   `--models DIR` skips training and evaluates DIR/METHOD.onnx as they are;
 3. `dynamo eval --methods model,model-msr,model-no-penalty,seal,centroid` with the three
    files (`--model-file`) on every `--eval SEED:SCENES` set (default: the docs' three sets),
-   into OUT/eval-SEED;
+   into OUT/eval-SEED, with every `--eval-set KEY=VALUE` passed on as `--set` (e.g. the
+   thesis' execution-time DexNet filter, `cluster.seal_filter_min=0.1`);
 4. OUT/table34.md (and the same on stdout): the success rates beside the thesis', the paired
    differences of neighbours in the thesis' order (mean over scenes and 95 % CI, from
    eval-scenes.csv), and per set whether the order holds.
@@ -142,10 +147,15 @@ def paired(a: list[float], b: list[float]) -> tuple[float, float]:
 def report(args, sets: list[tuple[int, int]]) -> str:
     rates = {s: scene_rates(args.out / f"eval-{s}" / "eval-scenes.csv", args.grasps) for s, _ in sets}
     head = " | ".join(f"seeds {s}.. ({n})" for s, n in sets)
+    if args.models is None:
+        trained = (f"{args.scenes_label}, {args.epochs} epochs ({args.arch} width {args.width}, "
+                   f"batch {args.batch}, lr {args.lr}, StepLR {args.step}/{args.gamma}, {args.device}, "
+                   f"training seed {args.seed}, {LABEL_RULES[args.label_rule]})")
+    else:
+        trained = f"the models in {args.models}, held out from {args.scenes_label}"
+    settings = "".join(f", `--set {kv}`" for kv in args.eval_set)
     lines = [
-        f"Table 3.4 reproduced: {args.scenes_label}, {args.epochs} epochs ({args.arch} width {args.width}, "
-        f"batch {args.batch}, lr {args.lr}, StepLR {args.step}/{args.gamma}, {args.device}, training seed {args.seed}, "
-        f"{LABEL_RULES[args.label_rule]}); {args.grasps} grasps per scene and method.",
+        f"Table 3.4 reproduced: {trained}; {args.grasps} grasps per scene and method{settings}.",
         "",
         f"| method | thesis | {head} |",
         "|---|---:|" + "---:|" * len(sets),
@@ -192,12 +202,22 @@ def main() -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per training run")
     ap.add_argument("--parallel", type=int, default=1, help="training runs at once")
+    ap.add_argument("--models", type=Path, help="evaluate DIR/METHOD.onnx as they are (no training)")
+    ap.add_argument("--eval-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="passed to every `dynamo eval` as --set, repeatable")
     args = ap.parse_args()
     sets = args.eval or [eval_set(s) for s in DEFAULT_EVAL]
     if not args.dynamo.exists():
         ap.error(f"--dynamo {args.dynamo}: no such binary (cargo build --release -p dynamo)")
     if args.parallel < 1:
         ap.error(f"--parallel {args.parallel}: at least 1")
+    for kv in args.eval_set:
+        if "=" not in kv:
+            ap.error(f"--eval-set {kv!r}: expected KEY=VALUE, e.g. cluster.seal_filter_min=0.1")
+    if args.models is not None:
+        missing = [m for m in LEARNED if not (args.models / f"{m}.onnx").is_file()]
+        if missing:
+            ap.error(f"--models {args.models}: no {', '.join(f'{m}.onnx' for m in missing)}")
     args.out.mkdir(parents=True, exist_ok=True)
     logs = args.out / "logs"
     logs.mkdir(exist_ok=True)
@@ -211,9 +231,12 @@ def main() -> int:
                      "--jobs", str(args.sim_jobs), "--quiet", "--out", str(data)], logs / "sim-gen.log")
         lo, hi = json.loads((data / "manifest.json").read_text())["seed_range"]
         args.scenes_label = f"{hi - lo} training scenes (seeds {lo}..{hi}, {data})"
-        models_dir = args.out / "models"
-        models_dir.mkdir(exist_ok=True)
-        train_all(args, data, models_dir)
+        if args.models is None:
+            models_dir = args.out / "models"
+            models_dir.mkdir(exist_ok=True)
+            train_all(args, data, models_dir)
+        else:
+            models_dir = args.models
         files = [a for m in LEARNED for a in ("--model-file", f"{m}={models_dir / f'{m}.onnx'}")]
         for seed, n in sets:
             out = args.out / f"eval-{seed}"
@@ -221,6 +244,7 @@ def main() -> int:
                 continue
             run([str(args.dynamo), "eval", "--scenes", str(n), "--grasps", str(args.grasps), "--seed", str(seed),
                  "--methods", ",".join(m for m, _, _ in THESIS), *files, "--train-dataset", str(data),
+                 *[a for kv in args.eval_set for a in ("--set", kv)],
                  "--jobs", str(args.sim_jobs), "--quiet", "--out", str(out)], logs / f"eval-{seed}.log")
         text = report(args, sets)
     except (RuntimeError, OSError, KeyError, ValueError) as e:

@@ -25,6 +25,7 @@ pub mod scorer;
 pub mod seal;
 pub mod segment;
 pub mod selection;
+pub mod synthetic;
 pub mod trajectory;
 
 pub use decider::Decider;

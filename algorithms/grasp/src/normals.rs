@@ -308,33 +308,11 @@ pub fn normal_at(t: &CropTensor, row: usize, col: usize, radius_m: f32) -> Optio
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dynamo_contract::{boxed_zeroed, GridToPixel};
 
     /// A tensor holding the surface z = z0 + a x + b y seen by a camera with fx = 500,
-    /// 1 px per cell.
+    /// 1 px per cell: each cell's ray intersected with the plane.
     fn plane_tensor(z0: f32, a: f32, b: f32) -> Box<CropTensor> {
-        let mut t = boxed_zeroed::<CropTensor>();
-        t.intrinsics = [500.0, 500.0, 128.0, 128.0];
-        t.grid_to_pixel = GridToPixel {
-            origin_u: 0.0,
-            origin_v: 0.0,
-            step_px: 1.0,
-            reserved: 0.0,
-        };
-        for r in 0..GRID {
-            for c in 0..GRID {
-                let cell = r * GRID + c;
-                // Ray through the pixel, intersected with the plane.
-                let (dx, dy) = ((c as f32 - 128.0) / 500.0, (r as f32 - 128.0) / 500.0);
-                let z = z0 / (1.0 - a * dx - b * dy);
-                t.data[cell] = dx * z;
-                t.data[GRID_CELLS + cell] = dy * z;
-                t.data[2 * GRID_CELLS + cell] = z;
-                t.data[3 * GRID_CELLS + cell] = 1.0;
-                t.valid[cell] = 1;
-            }
-        }
-        t
+        crate::synthetic::surface_tensor(500.0, |dx, dy| Some(z0 / (1.0 - a * dx - b * dy)))
     }
 
     fn expected(a: f32, b: f32) -> [f32; 3] {

@@ -483,7 +483,6 @@ pub fn seal_quality(
 mod tests {
     use super::*;
     use crate::normals::normal_at;
-    use dynamo_contract::{boxed_zeroed, GridToPixel};
 
     const FX: f32 = 700.0;
 
@@ -513,33 +512,8 @@ mod tests {
         tensor_fx(FX, depth)
     }
 
-    /// A metric-mode tensor of a camera (focal length `fx`, 1 px per cell, principal point at
-    /// the grid centre) looking at a surface given as depth along each ray (`None` = no
-    /// target).
     fn tensor_fx(fx: f32, depth: impl Fn(f32, f32) -> Option<f32>) -> Box<CropTensor> {
-        let mut t = boxed_zeroed::<CropTensor>();
-        t.intrinsics = [fx, fx, 128.0, 128.0];
-        t.mode = 1;
-        t.grid_to_pixel = GridToPixel {
-            origin_u: 0.0,
-            origin_v: 0.0,
-            step_px: 1.0,
-            reserved: 0.0,
-        };
-        for r in 0..GRID {
-            for c in 0..GRID {
-                let cell = r * GRID + c;
-                let (dx, dy) = ((c as f32 - 128.0) / fx, (r as f32 - 128.0) / fx);
-                if let Some(z) = depth(dx, dy) {
-                    t.data[cell] = dx * z;
-                    t.data[GRID_CELLS + cell] = dy * z;
-                    t.data[2 * GRID_CELLS + cell] = z;
-                    t.data[3 * GRID_CELLS + cell] = 1.0;
-                    t.valid[cell] = 1;
-                }
-            }
-        }
-        t
+        crate::synthetic::surface_tensor(fx, depth)
     }
 
     fn params() -> SealParams {

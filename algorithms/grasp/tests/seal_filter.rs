@@ -3,44 +3,21 @@
 //! analytic seal quality (the `seal` scorer's map) is below the threshold before selection,
 //! for the model's maps only.
 
-use dynamo_contract::{
-    boxed_zeroed, CropTensor, GraspCandidate, GridToPixel, GRID, GRID_CELLS, MAX_MAPS,
-};
+use dynamo_contract::{CropTensor, GraspCandidate, GRID, GRID_CELLS, MAX_MAPS};
 use dynamo_grasp::candidates::CandidateStep;
 use dynamo_grasp::normals::NormalMap;
 use dynamo_grasp::scorer::scorer_code;
 use dynamo_grasp::seal::{seal_map, SealParams};
+use dynamo_grasp::synthetic::surface_tensor;
 use dynamo_rt_config::{Config, Scorer};
 
 /// Focal length (px) of a camera whose grid cells (one pixel each) are 1.17 mm at 0.5 m.
 const FX: f32 = 426.7;
 
-/// A metric-mode tensor of a face 0.5 m away, all of it target, with a 40 mm step down the
-/// line col = 192: a cup centred on the step cannot seal, one on the flat left half can.
+/// A face 0.5 m away, all of it target, with a 40 mm step down the line col = 192: a cup
+/// centred on the step cannot seal, one on the flat left half can.
 fn stepped_face() -> Box<CropTensor> {
-    let mut t: Box<CropTensor> = boxed_zeroed();
-    t.intrinsics = [FX, FX, 128.0, 128.0];
-    t.mode = 1;
-    t.grid_to_pixel = GridToPixel {
-        origin_u: 0.0,
-        origin_v: 0.0,
-        step_px: 1.0,
-        reserved: 0.0,
-    };
-    for r in 0..GRID {
-        for c in 0..GRID {
-            let cell = r * GRID + c;
-            let z = if c < 192 { 0.5 } else { 0.54 };
-            t.data[cell] = (c as f32 - 128.0) / FX * z;
-            t.data[GRID_CELLS + cell] = (r as f32 - 128.0) / FX * z;
-            t.data[2 * GRID_CELLS + cell] = z;
-            t.data[3 * GRID_CELLS + cell] = 1.0;
-            t.valid[cell] = 1;
-        }
-    }
-    t.target_id = 1;
-    t.target_cells = GRID_CELLS as u32;
-    t
+    surface_tensor(FX, |dx, _| Some(if dx < 64.0 / FX { 0.5 } else { 0.54 }))
 }
 
 /// Two round blobs of radius 6 cells: 0.98 centred on the step at (128, 192), 0.93 on the
