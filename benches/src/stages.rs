@@ -193,6 +193,17 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         k += 1;
         black_box(step.run(&tensors[i], model_code, &maps[i], 1, &mut cands));
     });
+    // The same with the thesis' execution-time seal filter on (`cluster.seal_filter_min`):
+    // the seal quality scored at the cells the selection can use.
+    let mut filtered_cfg = cfg.cluster.clone();
+    filtered_cfg.seal_filter_min = 0.1;
+    let mut filtered_step = CandidateStep::new(&filtered_cfg, &cfg.infer, &cfg.tool);
+    let mut k = 0;
+    let filtered_t = time_n(iterations, 5, || {
+        let i = k % tensors.len();
+        k += 1;
+        black_box(filtered_step.run(&tensors[i], model_code, &maps[i], 1, &mut cands));
+    });
     // Its first part alone: the selection (mask, threshold, DBSCAN, ranking).
     let mut selector = dynamo_grasp::selection::Selector::new(&cfg.cluster);
     let mut k = 0;
@@ -242,8 +253,21 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
             name: "  of which the selection (mask, DBSCAN, ranking)".into(),
             latency: selection_t.summary(),
         },
+        Timing {
+            name: "cluster stage with seal_filter_min = 0.1".into(),
+            latency: filtered_t.summary(),
+        },
     ];
-    let mut ratios = Vec::new();
+    let mut ratios = vec![
+        (
+            "cluster stage p50: with the seal filter / without".to_string(),
+            filtered_t.summary().p50_us / cluster_t.summary().p50_us,
+        ),
+        (
+            "seal map (all cells) p50 / cluster stage with the seal filter p50".to_string(),
+            seal_map_t.summary().p50_us / filtered_t.summary().p50_us,
+        ),
+    ];
     for (label, sel) in [("seal map", &largest), ("model-like blobs", &blobs)] {
         let pts: Vec<(i32, i32)> = (0..GRID_CELLS)
             .filter(|&i| sel[i])
