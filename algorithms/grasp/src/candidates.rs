@@ -164,13 +164,18 @@ pub struct CandidateStep {
 pub const SEAL_FILTER_FALLBACK_CELLS: usize = 2048;
 
 /// `cluster.seal_filter_min`: a learned model's map without the cells whose analytic seal
-/// quality (the `seal` scorer's value, [`seal_quality`]) is below the threshold, scored
-/// lazily. The selection only ever uses the cells at or above `cluster.threshold` (the
+/// quality (the `seal` scorer's value, [`seal_quality`], without its limit on the angle to
+/// the optical axis) is below the threshold, scored lazily. The limit is gqcnn's suction
+/// sampler check, which the original authors' copy has commented out; kept, it would drop
+/// every pick on a face turned more than `infer.max_approach_angle_deg` from the camera,
+/// which the model ranks on the push's outcome (docs/results/seal-filter/). The selection only ever uses the cells at or above `cluster.threshold` (the
 /// DBSCAN input) or, when none of those survives, the best surviving cell; so only those
 /// are scored, which gives the selection of the fully filtered map at a fraction of the
 /// seal map's cost. Buffers are allocated at start-up when the filter is on.
 struct SealFilter {
     min_quality: f32,
+    /// The seal scorer's parameters, any approach towards the camera allowed.
+    seal: SealParams,
     normals: NormalMap,
     filtered: Vec<f32>,
     /// Target cells below the threshold, sorted best first for the fallback.
@@ -178,9 +183,13 @@ struct SealFilter {
 }
 
 impl SealFilter {
-    fn new(min_quality: f32) -> Self {
+    fn new(min_quality: f32, seal: SealParams) -> Self {
         Self {
             min_quality,
+            seal: SealParams {
+                min_cos_optical: 0.0,
+                ..seal
+            },
             normals: NormalMap::new(),
             filtered: vec![0.0; GRID_CELLS],
             below: Vec::with_capacity(GRID_CELLS),
@@ -193,12 +202,11 @@ impl SealFilter {
         t: &CropTensor,
         map: &[f32],
         threshold: f32,
-        seal: &SealParams,
         normal_radius_m: f32,
     ) -> &[f32] {
         self.normals.compute_tables(t);
         let com = target_centroid(&self.normals);
-        let normals = &self.normals;
+        let (normals, seal) = (&self.normals, &self.seal);
         let passes = |cell: usize| {
             normals
                 .fit_normal(t, cell, normal_radius_m)
@@ -246,7 +254,8 @@ impl CandidateStep {
             cfg: cfg.clone(),
             seal: SealParams::new(infer, tool),
             normal_radius_m: infer.normal_radius_m as f32,
-            seal_filter: (cfg.seal_filter_min > 0.0).then(|| SealFilter::new(cfg.seal_filter_min)),
+            seal_filter: (cfg.seal_filter_min > 0.0)
+                .then(|| SealFilter::new(cfg.seal_filter_min, SealParams::new(infer, tool))),
         }
     }
 
@@ -270,7 +279,7 @@ impl CandidateStep {
         let mut map = &maps[..GRID_CELLS];
         if let Some(filter) = self.seal_filter.as_mut() {
             if scorer == scorer_code(ScorerKind::Model) {
-                map = filter.apply(t, map, self.cfg.threshold, &self.seal, self.normal_radius_m);
+                map = filter.apply(t, map, self.cfg.threshold, self.normal_radius_m);
             }
         }
         let picks = self

@@ -46,18 +46,23 @@ fn first_candidate(cfg: &Config, scorer: Scorer, t: &CropTensor, maps: &[f32]) -
     out[0]
 }
 
-/// The seal scorer's map value at (row, col) of `t`.
-fn seal_quality(cfg: &Config, t: &CropTensor, row: usize, col: usize) -> f32 {
+/// The seal quality the filter judges by: the seal scorer's map without its optical-axis
+/// limit (`any_angle`) or with it.
+fn quality_map(cfg: &Config, t: &CropTensor, any_angle: bool) -> Vec<f32> {
     let mut normals = NormalMap::new();
     normals.compute(t, cfg.infer.normal_radius_m as f32);
+    let mut params = SealParams::new(&cfg.infer, &cfg.tool);
+    if any_angle {
+        params.min_cos_optical = 0.0;
+    }
     let mut map = vec![0.0f32; GRID_CELLS];
-    seal_map(
-        t,
-        &normals,
-        &SealParams::new(&cfg.infer, &cfg.tool),
-        &mut map,
-    );
-    map[row * GRID + col]
+    seal_map(t, &normals, &params, &mut map);
+    map
+}
+
+/// [`quality_map`]'s value at (row, col), without the optical-axis limit.
+fn seal_quality(cfg: &Config, t: &CropTensor, row: usize, col: usize) -> f32 {
+    quality_map(cfg, t, true)[row * GRID + col]
 }
 
 #[test]
@@ -141,15 +146,7 @@ fn scoring_only_the_cells_the_selection_uses_equals_filtering_the_whole_map() {
     let t = stepped_face();
     let mut cfg = Config::default();
     cfg.cluster.max_candidates = 16;
-    let mut normals = NormalMap::new();
-    normals.compute(&t, cfg.infer.normal_radius_m as f32);
-    let mut quality = vec![0.0f32; GRID_CELLS];
-    seal_map(
-        &t,
-        &normals,
-        &SealParams::new(&cfg.infer, &cfg.tool),
-        &mut quality,
-    );
+    let quality = quality_map(&cfg, &t, true);
     // Maps: blobs on and off the step (clusters), and a cone below the DBSCAN threshold
     // peaking next to the step (the fallback: the best cell that seals, within the
     // fallback's first SEAL_FILTER_FALLBACK_CELLS cells).
@@ -185,4 +182,36 @@ fn scoring_only_the_cells_the_selection_uses_equals_filtering_the_whole_map() {
             }
         }
     }
+}
+
+#[test]
+fn the_filter_keeps_a_face_turned_beyond_the_seal_scorers_optical_axis_limit() {
+    // A flat face turned 45 deg from the camera: the seal scorer (gqcnn's 30 deg check) gives
+    // it 0, but it seals; the filter judges the seal alone, as the original authors' sampler
+    // (the check commented out), and keeps the model's pick on it.
+    let t = surface_tensor(FX, |dx, _| Some(0.5 / (1.0 - dx)));
+    let mut cfg = Config::default();
+    cfg.infer.wrench_mass_kg = 0.0; // the seal alone: the face's centroid is off its centre
+    let centre = 128 * GRID + 128;
+    assert_eq!(
+        quality_map(&cfg, &t, false)[centre],
+        0.0,
+        "beyond 30 deg for the scorer"
+    );
+    let q = quality_map(&cfg, &t, true)[centre];
+    assert!(q > 0.9, "a flat face seals: {q}");
+    let mut maps = vec![0.0f32; MAX_MAPS * GRID_CELLS];
+    for (cell, v) in maps.iter_mut().take(GRID_CELLS).enumerate() {
+        let (r, c) = ((cell / GRID) as f32 - 128.0, (cell % GRID) as f32 - 128.0);
+        *v = if r * r + c * c <= 36.0 { 0.95 } else { 0.1 };
+    }
+    let mut filtered = cfg.clone();
+    filtered.cluster.seal_filter_min = 0.5;
+    let c = first_candidate(&filtered, Scorer::Model, &t, &maps);
+    assert!(
+        (c.cell_row - 128.0).abs() <= 1.0 && (c.cell_col - 128.0).abs() <= 1.0,
+        "the pick stays on the blob: ({}, {})",
+        c.cell_row,
+        c.cell_col
+    );
 }
