@@ -617,9 +617,10 @@ pub struct ClusterConfig {
     /// Candidates with a seal score below this are dropped (0 keeps all).
     pub min_seal_score: f32,
     /// A learned model's map loses every cell whose analytic seal quality (the `seal`
-    /// scorer's map: S_deform times the gravity-wrench resistance) is below this before
-    /// selection: the thesis (3.4) filters out "grasp points that offer inadequate air seals
-    /// and wrench resistance based on DexNet's output" at execution. 0 turns it off.
+    /// scorer's value, S_deform times the gravity-wrench resistance, but at any angle to the
+    /// optical axis) is below this before selection: the thesis (3.4) filters out "grasp
+    /// points that offer inadequate air seals and wrench resistance based on DexNet's
+    /// output" at execution. 0 turns it off.
     pub seal_filter_min: f32,
     /// How candidates are taken from the `seal` scorer's map: `best-first` (DexNet 3.0's
     /// policy: grasps ranked by predicted quality, best first) or `clusters` (the DYNAMO-GRASP
