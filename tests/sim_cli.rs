@@ -385,19 +385,8 @@ fn eval_writes_the_table_csv_and_chart_and_show_draws_an_attempt() {
         g["pixel"][1].as_f64().unwrap(),
     );
     let png_path = root.join("show.png");
-    let shown = run_ok(&[
-        "sim",
-        "show",
-        "--seed",
-        "42",
-        "--point",
-        &format!("{u}"),
-        &format!("{v}"),
-        "--json",
-        "--out",
-        png_path.to_str().unwrap(),
-    ]);
-    let j: serde_json::Value = serde_json::from_str(&shown).unwrap();
+    let (u, v) = (format!("{u}"), format!("{v}"));
+    let j = show_json("42", (&u, &v), &[], &png_path);
     assert_eq!(j["cell"], g["cell"], "the pixel maps back to its cell");
     assert_eq!(
         j["result"]["outcome"], g["outcome"],

@@ -165,13 +165,17 @@ pub const SEAL_FILTER_FALLBACK_CELLS: usize = 2048;
 
 /// `cluster.seal_filter_min`: a learned model's map without the cells whose analytic seal
 /// quality (the `seal` scorer's value, [`seal_quality`], without its limit on the angle to
-/// the optical axis) is below the threshold, scored lazily. The limit is gqcnn's suction
-/// sampler check, which the original authors' copy has commented out; kept, it would drop
-/// every pick on a face turned more than `infer.max_approach_angle_deg` from the camera,
-/// which the model ranks on the push's outcome (docs/results/seal-filter/). The selection only ever uses the cells at or above `cluster.threshold` (the
-/// DBSCAN input) or, when none of those survives, the best surviving cell; so only those
-/// are scored, which gives the selection of the fully filtered map at a fraction of the
-/// seal map's cost. Buffers are allocated at start-up when the filter is on.
+/// the optical axis) is below the threshold, scored lazily.
+///
+/// The limit is gqcnn's suction sampler check, which the original authors' copy has
+/// commented out; kept, it would drop every pick on a face turned more than
+/// `infer.max_approach_angle_deg` from the camera, which the model ranks on the push's
+/// outcome (docs/results/seal-filter/).
+///
+/// The selection only ever uses the cells at or above `cluster.threshold` (the DBSCAN
+/// input) or, when none of those survives, the best surviving cell; so only those are
+/// scored, which gives the selection of the fully filtered map at a fraction of the seal
+/// map's cost. Buffers are allocated at start-up when the filter is on.
 struct SealFilter {
     min_quality: f32,
     /// The seal scorer's parameters, any approach towards the camera allowed.
@@ -229,16 +233,18 @@ impl SealFilter {
             }
         }
         if !any_above {
-            // Best first, ties in row-major order (the selection's argmax rule).
-            self.below.sort_unstable_by(|&a, &b| {
-                map[b as usize].total_cmp(&map[a as usize]).then(a.cmp(&b))
-            });
-            if let Some(&cell) = self
-                .below
-                .iter()
-                .take(SEAL_FILTER_FALLBACK_CELLS)
-                .find(|&&cell| passes(cell as usize))
-            {
+            // Best first, ties in row-major order (the selection's argmax rule); only the
+            // best SEAL_FILTER_FALLBACK_CELLS are scored, so only they are sorted (the rest
+            // set apart in O(n), in place).
+            let best_first =
+                |&a: &u32, &b: &u32| map[b as usize].total_cmp(&map[a as usize]).then(a.cmp(&b));
+            if self.below.len() > SEAL_FILTER_FALLBACK_CELLS {
+                self.below
+                    .select_nth_unstable_by(SEAL_FILTER_FALLBACK_CELLS - 1, best_first);
+                self.below.truncate(SEAL_FILTER_FALLBACK_CELLS);
+            }
+            self.below.sort_unstable_by(best_first);
+            if let Some(&cell) = self.below.iter().find(|&&cell| passes(cell as usize)) {
                 self.filtered[cell as usize] = map[cell as usize];
             }
         }
