@@ -1,6 +1,7 @@
 //! The Python side: an independent HdrHistogram implementation reads `dynamo run --hlog`
 //! logs and finds the same p99 as the run's table; the Python camera-driver example
-//! round-trips frames through a running pipeline. The PyPI packages of
+//! round-trips frames through a running pipeline; the Table 3.4 order analysis
+//! (tools/train/order_power.py) gives the known chances of made-up tables. The PyPI packages of
 //! tools/python/requirements.txt are installed into target/python-deps on first use.
 
 mod common;
@@ -371,4 +372,174 @@ fn bench_pipeline_vs_python_times_both_stacks_on_the_same_frame() {
         "ur-analytic-ik solved: {v}"
     );
     iso.assert_clean();
+}
+
+/// Writes an eval-scenes.csv with the five Table 3.4 methods' successes per scene (the
+/// columns `tools/train/order_power.py` reads; `dynamo eval` writes more).
+fn write_scenes_csv(path: &std::path::Path, rows: &[[u32; 5]]) {
+    let methods = ["model", "model-msr", "model-no-penalty", "seal", "centroid"];
+    let mut text = String::from("index,seed");
+    for m in methods {
+        text.push_str(&format!(",{m}_successes"));
+    }
+    text.push('\n');
+    for (i, r) in rows.iter().enumerate() {
+        text.push_str(&format!("{i},{}", 9_000_000 + i));
+        for k in r {
+            text.push_str(&format!(",{k}"));
+        }
+        text.push('\n');
+    }
+    std::fs::write(path, text).unwrap();
+}
+
+/// The standard normal's distribution function (Abramowitz and Stegun 7.1.26, |error| below
+/// 1.5e-7).
+fn normal_cdf(z: f64) -> f64 {
+    let x = z.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x);
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let erf = 1.0 - poly * (-x * x).exp();
+    0.5 * (1.0 + erf.copysign(z))
+}
+
+fn order_power(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    Command::new("python3")
+        .arg(repo().join("tools/train/order_power.py"))
+        .args(args)
+        .output()
+        .expect("python3 runs")
+}
+
+/// The order's chance for methods that are exchangeable (every scene's results appear under
+/// all 120 orderings of the methods): each strict order of five is equally likely, 1/120,
+/// and each pair is a coin toss. Methods that differ by whole grasps on every scene (no
+/// scene-to-scene spread in the differences) show their order always.
+#[test]
+fn order_power_matches_exchangeable_and_certain_orders() {
+    let dir = std::env::temp_dir().join(format!("dynamo_order_power_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let base: [[u32; 5]; 4] = [
+        [5, 4, 3, 1, 0],
+        [2, 2, 5, 4, 1],
+        [5, 5, 5, 0, 3],
+        [1, 0, 4, 4, 2],
+    ];
+    let mut perms = Vec::new();
+    for code in 0..5u32.pow(5) {
+        let p: Vec<usize> = (0..5).map(|i| (code / 5u32.pow(i) % 5) as usize).collect();
+        let mut seen = [false; 5];
+        if p.iter().all(|&i| !std::mem::replace(&mut seen[i], true)) {
+            perms.push(p);
+        }
+    }
+    assert_eq!(perms.len(), 120);
+    let exchangeable: Vec<[u32; 5]> = base
+        .iter()
+        .flat_map(|b| perms.iter().map(move |p| std::array::from_fn(|j| b[p[j]])))
+        .collect();
+    let csv = dir.join("exchangeable.csv");
+    write_scenes_csv(&csv, &exchangeable);
+    let out = order_power(&[
+        csv.as_os_str(),
+        "--json".as_ref(),
+        "--set-scenes".as_ref(),
+        "260".as_ref(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let measured = &v["hypotheses"]["measured"]["sets"]["260"];
+    let one = measured["one_set"].as_f64().unwrap();
+    // 100 000 draws: the estimate's standard error at 1/120 is 0.0003.
+    assert!(
+        (one - 1.0 / 120.0).abs() < 0.0015,
+        "P(order) {one}, expected 1/120: {v}"
+    );
+    for p in measured["pairs"].as_array().unwrap() {
+        let p = p.as_f64().unwrap();
+        assert!(
+            (p - 0.5).abs() < 1e-9,
+            "a pair of exchangeable methods: {p}, expected 0.5"
+        );
+    }
+    // The thesis' rates on the same (wide) spread: every gap positive, far more likely than
+    // chance but not certain.
+    let thesis = v["hypotheses"]["thesis"]["sets"]["260"]["one_set"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        thesis > 10.0 * one && thesis < 0.9,
+        "P(order | thesis' rates) {thesis}"
+    );
+    // Each pair's chance is the normal one of a 260-scene mean of the per-scene
+    // differences: Full - MSR's gap 1.30 points over its standard error.
+    let d: Vec<f64> = exchangeable
+        .iter()
+        .map(|r| (r[0] as f64 - r[1] as f64) / 5.0)
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (d.len() - 1) as f64;
+    let z = (0.8805 - 0.8675) / (var / 260.0).sqrt();
+    let expected = normal_cdf(z);
+    let pair = v["hypotheses"]["thesis"]["sets"]["260"]["pairs"][0]
+        .as_f64()
+        .unwrap();
+    assert!(
+        (pair - expected).abs() < 1e-4,
+        "P(Full > MSR | thesis' rates) {pair}, expected {expected}"
+    );
+
+    // Method j scores 4 - j grasps more than the last on every scene: certain.
+    let ordered: Vec<[u32; 5]> = (0..40)
+        .map(|i| std::array::from_fn(|j| (i % 2) + 4 - j as u32))
+        .collect();
+    let csv = dir.join("ordered.csv");
+    write_scenes_csv(&csv, &ordered);
+    let out = order_power(&[csv.as_os_str(), "--json".as_ref()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for n in ["260", "2000"] {
+        let set = &v["hypotheses"]["measured"]["sets"][n];
+        assert_eq!(set["one_set"].as_f64(), Some(1.0), "{n} scenes: {v}");
+        assert_eq!(
+            set["two_disjoint_sets"].as_f64(),
+            Some(1.0),
+            "{n} scenes: {v}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A table without one of the five methods, or a count above the grasps per scene, is
+/// refused with the column and value named, not analysed.
+#[test]
+fn order_power_refuses_bad_tables() {
+    let dir = std::env::temp_dir().join(format!("dynamo_order_power_bad_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let csv = dir.join("too_many.csv");
+    write_scenes_csv(&csv, &[[5, 4, 3, 2, 1], [7, 4, 3, 2, 1]]);
+    let out = order_power(&[csv.as_os_str()]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("model_successes 7 outside 0..5"), "{err}");
+    let csv = dir.join("no_centroid.csv");
+    std::fs::write(&csv, "index,seed,model_successes,model-msr_successes,model-no-penalty_successes,seal_successes\n0,1,5,5,5,5\n").unwrap();
+    let out = order_power(&[csv.as_os_str()]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no column centroid_successes"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

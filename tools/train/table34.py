@@ -26,13 +26,15 @@ Steps, each skipped when its output is already there (a rerun after a crash resu
    thesis' execution-time DexNet filter, `cluster.seal_filter_min=0.1`);
 4. OUT/table34.md (and the same on stdout): the success rates beside the thesis', the paired
    differences of neighbours in the thesis' order (mean over scenes and 95 % CI, from
-   eval-scenes.csv), and per set whether the order holds.
+   eval-scenes.csv), per set whether the order holds, and how much a set's order says: the
+   chance that a set of each evaluated size shows the thesis' order if the methods' true
+   rates were the thesis' and if they were the measured ones (`order_power.py`, from the
+   pooled scenes' covariance).
 
 Exit status: 0 when every step ran (whatever the order), 1 when a step failed.
 """
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -41,14 +43,10 @@ import sys
 import time
 from pathlib import Path
 
-# The thesis' Table 3.4, in its order.
-THESIS = [
-    ("model", "Dyn(Full)", 88.05),
-    ("model-msr", "Dyn w/ MSR", 86.75),
-    ("model-no-penalty", "Dyn w/o PEN", 82.93),
-    ("seal", "DexNet (seal stand-in)", 81.12),
-    ("centroid", "Centroid", 78.78),
-]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import order_power  # noqa: E402
+from order_power import THESIS  # noqa: E402  (the thesis' Table 3.4, in its order)
+
 LEARNED = {
     "model": ["--loss", "lymax", "--all-weight", "0", "--labels", "penalty"],
     "model-msr": ["--loss", "mse", "--labels", "penalty"],
@@ -130,9 +128,8 @@ def train_all(args, data: Path, models_dir: Path) -> None:
 
 def scene_rates(path: Path, grasps: int) -> dict[str, list[float]]:
     """Per method, each scene's success rate, from eval-scenes.csv."""
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    return {m: [int(r[f"{m}_successes"]) / grasps for r in rows] for m, _, _ in THESIS}
+    rows = order_power.read_scenes(path, grasps)
+    return {m: [r[j] for r in rows] for j, m in enumerate(order_power.METHODS)}
 
 
 def paired(a: list[float], b: list[float]) -> tuple[float, float]:
@@ -175,6 +172,10 @@ def report(args, sets: list[tuple[int, int]]) -> str:
         lines.append(f"| {an} - {bn} | {at - bt:+.2f} | {' | '.join(cells)} |")
     lines += ["", "`*`: the interval excludes 0.", "", "The thesis' order " + "; ".join(
         f"on seeds {s}..: {'holds' if holds[s] else 'does not hold'}" for s, _ in sets) + "."]
+    # How much one set's order says: its chance under the thesis' rates and under ours.
+    pooled = [r for s, _ in sets for r in order_power.read_scenes(args.out / f"eval-{s}" / "eval-scenes.csv", args.grasps)]
+    sizes = sorted({n for _, n in sets})
+    lines += ["", order_power.markdown(order_power.analyse(pooled, sizes, draws=100_000, seed=0)).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
