@@ -9,7 +9,7 @@ use dynamo_grasp::dbscan::GridDbscan;
 use dynamo_grasp::normals::NormalMap;
 use dynamo_grasp::planner::{ArmState, ReachPlanner};
 use dynamo_grasp::scorer::scorer_code;
-use dynamo_grasp::seal::{seal_map, SealParams};
+use dynamo_grasp::seal::{seal_map, RimPlanes, SealParams};
 use dynamo_grasp::Decider;
 use dynamo_pipeline::latency::LatencySummary;
 use dynamo_rt_config::{Config, Scorer as ScorerKind};
@@ -155,6 +155,7 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
     let seal = SealParams::from_config(cfg);
     let radius = cfg.infer.normal_radius_m as f32;
     let mut normals = NormalMap::new();
+    let mut planes = RimPlanes::new();
     let mut tensors = Vec::new();
     let mut maps = Vec::new();
     for f in &frames {
@@ -162,7 +163,7 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         if crop(&ImageView::of_frame(f), &cfg.crop, &mut scratch, &mut t).is_ok() {
             let mut m = vec![0.0f32; GRID_CELLS];
             normals.compute(&t, radius);
-            seal_map(&t, &normals, &seal, &mut m);
+            seal_map(&t, &normals, Some(&mut planes), &seal, &mut m);
             tensors.push(t);
             maps.push(m);
         }
@@ -180,7 +181,16 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         let t = &tensors[k % tensors.len()];
         k += 1;
         normals.compute(t, radius);
-        seal_map(t, &normals, &seal, &mut map_out);
+        seal_map(t, &normals, Some(&mut planes), &seal, &mut map_out);
+        black_box(&map_out);
+    });
+    // The same map with every rim fit computed afresh (no memo): what the memo saves.
+    let mut k = 0;
+    let seal_map_fresh_t = time_n(iterations, 2, || {
+        let t = &tensors[k % tensors.len()];
+        k += 1;
+        normals.compute(t, radius);
+        seal_map(t, &normals, None, &seal, &mut map_out);
         black_box(&map_out);
     });
     // The cluster stage's own step, with the DYNAMO-GRASP (DBSCAN) selection of model maps.
@@ -246,6 +256,10 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
             latency: seal_map_t.summary(),
         },
         Timing {
+            name: "  the same without the rim-fit memo".into(),
+            latency: seal_map_fresh_t.summary(),
+        },
+        Timing {
             name: "cluster stage (mask, DBSCAN, candidates)".into(),
             latency: cluster_t.summary(),
         },
@@ -259,6 +273,10 @@ pub fn cluster_bench(cfg: &Config, iterations: usize) -> StageBench {
         },
     ];
     let mut ratios = vec![
+        (
+            "seal map p50: without the rim-fit memo / with it".to_string(),
+            seal_map_fresh_t.summary().p50_us / seal_map_t.summary().p50_us,
+        ),
         (
             "cluster stage p50: with the seal filter / without".to_string(),
             filtered_t.summary().p50_us / cluster_t.summary().p50_us,

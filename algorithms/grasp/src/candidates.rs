@@ -16,7 +16,9 @@
 use crate::approach::{predicted_approach, AngleLimits};
 use crate::normals::{normal_at, NormalMap};
 use crate::scorer::scorer_code;
-use crate::seal::{seal_quality, seal_score, seal_score_along, target_centroid, SealParams};
+use crate::seal::{
+    seal_quality, seal_score, seal_score_along, target_centroid, RimPlanes, SealParams,
+};
 use crate::selection::{selection_for, RankedPick, Selector};
 use dynamo_contract::{CropTensor, GraspCandidate, GRID, GRID_CELLS};
 use dynamo_rt_config::{
@@ -181,6 +183,8 @@ struct SealFilter {
     /// The seal scorer's parameters, any approach towards the camera allowed.
     seal: SealParams,
     normals: NormalMap,
+    /// The rim fits shared by neighbouring cells' cups.
+    planes: RimPlanes,
     filtered: Vec<f32>,
     /// Target cells below the threshold, sorted best first for the fallback.
     below: Vec<u32>,
@@ -195,6 +199,7 @@ impl SealFilter {
                 ..seal
             },
             normals: NormalMap::new(),
+            planes: RimPlanes::new(),
             filtered: vec![0.0; GRID_CELLS],
             below: Vec::with_capacity(GRID_CELLS),
         }
@@ -210,11 +215,18 @@ impl SealFilter {
     ) -> &[f32] {
         self.normals.compute_tables(t);
         let com = target_centroid(&self.normals);
-        let (normals, seal) = (&self.normals, &self.seal);
-        let passes = |cell: usize| {
+        let (normals, planes, seal, min_quality) = (
+            &self.normals,
+            &mut self.planes,
+            &self.seal,
+            self.min_quality,
+        );
+        let mut passes = |cell: usize| {
             normals
                 .fit_normal(t, cell, normal_radius_m)
-                .is_some_and(|n| seal_quality(t, normals, cell, n, com, seal) >= self.min_quality)
+                .is_some_and(|n| {
+                    seal_quality(t, normals, Some(&mut *planes), cell, n, com, seal) >= min_quality
+                })
         };
         self.filtered.fill(0.0);
         self.below.clear();

@@ -13,6 +13,7 @@
 //! bin or a neighbouring object at its silhouette.
 
 use dynamo_contract::{CropTensor, GRID, GRID_CELLS};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Smallest window half-size in cells.
 const MIN_HALF: usize = 1;
@@ -95,12 +96,18 @@ fn covariance(s: &[f64; 10]) -> [[f64; 3]; 3] {
     [[cxx, cxy, cxz], [cxy, cyy, cyz], [cxz, cyz, czz]]
 }
 
+/// The next [`NormalMap::tables_id`]: process-wide, so two maps never share one.
+static NEXT_TABLES_ID: AtomicU64 = AtomicU64::new(1);
+
 /// Normals of all target cells of one tensor, preallocated once.
 pub struct NormalMap {
     /// Summed-area tables, (GRID+1)^2 entries of 10 moments each.
     sat: Vec<[f64; 10]>,
     /// The point the moments are taken about (conditioning).
     reference: [f32; 3],
+    /// Which tables these are: unique per [`Self::compute_tables`] call in the process (0:
+    /// none yet), so memos of fits from them ([`crate::seal::RimPlanes`]) know a new frame.
+    tables_id: u64,
     /// Unit normal per cell (camera frame), valid where `has_normal`.
     pub normals: Vec<[f32; 3]>,
     /// 1 where a normal was computed.
@@ -119,6 +126,7 @@ impl NormalMap {
         Self {
             sat: vec![[0.0; 10]; (GRID + 1) * (GRID + 1)],
             reference: [0.0; 3],
+            tables_id: 0,
             normals: vec![[0.0; 3]; GRID_CELLS],
             has_normal: vec![0; GRID_CELLS],
         }
@@ -158,6 +166,12 @@ impl NormalMap {
             }
         }
         self.has_normal.fill(0);
+        self.tables_id = NEXT_TABLES_ID.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Which tables these are (see the field); changes with every [`Self::compute_tables`].
+    pub fn tables_id(&self) -> u64 {
+        self.tables_id
     }
 
     /// The normal of one cell of the tensor the tables were built on (camera-facing unit
@@ -242,15 +256,22 @@ pub fn plane_from_moments(
     s: &[f64; 10],
     reference: [f32; 3],
 ) -> Option<([f64; 3], Option<[f64; 3]>)> {
+    let centroid = centroid_from_moments(s, reference)?;
+    Some((centroid, smallest_eigenvector(covariance(s))))
+}
+
+/// The centroid of [`plane_from_moments`] alone (absolute, metres; `None` with fewer than
+/// three points), without the eigen-solve: the seal's rim search needs only where the patch
+/// under a rim point lies.
+pub fn centroid_from_moments(s: &[f64; 10], reference: [f32; 3]) -> Option<[f64; 3]> {
     if s[0] < 3.0 {
         return None;
     }
-    let centroid = [
+    Some([
         reference[0] as f64 + s[1] / s[0],
         reference[1] as f64 + s[2] / s[0],
         reference[2] as f64 + s[3] / s[0],
-    ];
-    Some((centroid, smallest_eigenvector(covariance(s))))
+    ])
 }
 
 /// Metres spanned by one grid cell at depth `z` (public for window sizing).

@@ -94,6 +94,8 @@ pub struct Scorer {
     params: SealParams,
     normal_radius_m: f32,
     normals: NormalMap,
+    /// The seal map's rim-fit memo (the seal scorer only).
+    planes: Option<seal::RimPlanes>,
 }
 
 impl Scorer {
@@ -120,6 +122,7 @@ impl Scorer {
             params: SealParams::new(cfg, tool),
             normal_radius_m: cfg.normal_radius_m as f32,
             normals: NormalMap::new(),
+            planes: (cfg.scorer == ScorerKind::Seal).then(seal::RimPlanes::new),
         })
     }
 
@@ -166,7 +169,7 @@ impl Scorer {
             }
             ScorerKind::Seal => {
                 self.normals.compute(t, self.normal_radius_m);
-                seal::seal_map(t, &self.normals, &self.params, map);
+                seal::seal_map(t, &self.normals, self.planes.as_mut(), &self.params, map);
             }
             ScorerKind::Model => match &mut self.model {
                 Some(m) => m.run(t, out)?,

@@ -29,7 +29,9 @@
 //! execute, a = -normal.
 //!
 //! The full map is computed at every target cell with the plane fits from the normal map's
-//! summed-area tables (O(1) per rim point); single candidates sum their windows directly.
+//! summed-area tables (O(1) per rim point), each cell's fit computed once per frame and
+//! shared by the cups whose rims land on it ([`RimPlanes`]); single candidates sum their
+//! windows directly.
 //!
 //! The seal *scorer* ([`seal_map`], the DexNet 3.0 stand-in) multiplies S_deform with DexNet
 //! 3.0's second criterion, resistance to the gravity wrench (thesis 3.2.1), in
@@ -40,7 +42,9 @@
 //! everywhere across a cylinder) leaves the scorer a flat plateau whose noisy maximum is an
 //! arbitrary point; with it the quality peaks where DexNet's does, over the mass.
 
-use crate::normals::{cell_size_at, plane_from_moments, window_moments_direct, NormalMap};
+use crate::normals::{
+    cell_size_at, centroid_from_moments, plane_from_moments, window_moments_direct, NormalMap,
+};
 use dynamo_contract::{CropTensor, GRID, GRID_CELLS};
 
 /// Rim points on the cup circle.
@@ -245,27 +249,79 @@ fn is_target_surface(t: &CropTensor, cell: usize) -> bool {
 
 /// The target surface cell nearest `cell` in the image within `radius` cells (`cell` itself
 /// when it is one): the original matches each rim point to the nearest target point and lets
-/// its flexion budget decide.
+/// its flexion budget decide. Of equally near cells the first in row-major order; the scan
+/// walks [`SNAP_OFFSETS`], nearest first, so it stops at the first target cell it meets.
 fn nearest_target_cell(t: &CropTensor, cell: usize, radius: i32) -> Option<usize> {
     if is_target_surface(t, cell) {
         return Some(cell);
     }
     let (r0, c0) = ((cell / GRID) as i32, (cell % GRID) as i32);
-    let mut best: Option<(i32, usize)> = None;
-    for dr in -radius..=radius {
-        for dc in -radius..=radius {
-            let (r, c) = (r0 + dr, c0 + dc);
-            if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
-                continue;
-            }
-            let k = r as usize * GRID + c as usize;
-            let d = dr * dr + dc * dc;
-            if is_target_surface(t, k) && best.is_none_or(|(bd, _)| d < bd) {
-                best = Some((d, k));
-            }
+    let farthest = 2 * radius * radius;
+    for &(dr, dc) in SNAP_OFFSETS.iter() {
+        let (dr, dc) = (dr as i32, dc as i32);
+        if dr * dr + dc * dc > farthest {
+            break;
+        }
+        let (r, c) = (r0 + dr, c0 + dc);
+        if dr.abs() > radius
+            || dc.abs() > radius
+            || r < 0
+            || c < 0
+            || r >= GRID as i32
+            || c >= GRID as i32
+        {
+            continue;
+        }
+        let k = r as usize * GRID + c as usize;
+        if is_target_surface(t, k) {
+            return Some(k);
         }
     }
-    best.map(|(_, k)| k)
+    None
+}
+
+/// Cells in the square of half-size [`MAX_FIT_HALF`].
+const SNAP_SQUARE: usize = (2 * MAX_FIT_HALF + 1) * (2 * MAX_FIT_HALF + 1);
+
+/// The offsets (row, column) of the square of half-size [`MAX_FIT_HALF`], sorted by squared
+/// distance, then row, then column: the order in which the first target cell met is the
+/// nearest, the first in row-major order among the equally near.
+const SNAP_OFFSETS: [(i8, i8); SNAP_SQUARE] = snap_offsets();
+
+const fn snap_offsets() -> [(i8, i8); SNAP_SQUARE] {
+    const fn key(o: (i8, i8)) -> (i32, i32, i32) {
+        let (r, c) = (o.0 as i32, o.1 as i32);
+        (r * r + c * c, r, c)
+    }
+    const fn before(a: (i32, i32, i32), b: (i32, i32, i32)) -> bool {
+        a.0 < b.0 || (a.0 == b.0 && (a.1 < b.1 || (a.1 == b.1 && a.2 < b.2)))
+    }
+    let h = MAX_FIT_HALF as i32;
+    let mut out = [(0i8, 0i8); SNAP_SQUARE];
+    let mut n = 0;
+    let mut r = -h;
+    while r <= h {
+        let mut c = -h;
+        while c <= h {
+            out[n] = (r as i8, c as i8);
+            n += 1;
+            c += 1;
+        }
+        r += 1;
+    }
+    // Insertion sort (a const fn has no sort).
+    let mut i = 1;
+    while i < SNAP_SQUARE {
+        let mut j = i;
+        while j > 0 && before(key(out[j]), key(out[j - 1])) {
+            let tmp = out[j];
+            out[j] = out[j - 1];
+            out[j - 1] = tmp;
+            j -= 1;
+        }
+        i += 1;
+    }
+    out
 }
 
 /// Where the plane fits' moments come from.
@@ -285,53 +341,186 @@ pub struct TensorSurface<'a> {
     pub moments: FitMoments<'a>,
     /// Fit radius, metres.
     pub fit_radius_m: f32,
+    /// The frame's rim fits computed so far, reused (with [`FitMoments::Tables`] only).
+    pub planes: Option<&'a mut RimPlanes>,
 }
 
-impl TensorSurface<'_> {
-    /// Moment sums of the target points in the window of half-size `half` around `cell`,
-    /// and the point they are taken about.
-    fn moments(&self, cell: usize, half: usize, q: [f32; 3]) -> ([f64; 10], [f32; 3]) {
-        let (r, c) = (cell / GRID, cell % GRID);
-        let window = (
-            r.saturating_sub(half),
-            c.saturating_sub(half),
-            (r + half + 1).min(GRID),
-            (c + half + 1).min(GRID),
-        );
-        match self.moments {
-            FitMoments::Tables(map) => (
-                map.window_moments(window.0, window.1, window.2, window.3),
-                map.reference(),
-            ),
-            FitMoments::Direct => (window_moments_direct(self.tensor, window, q), q),
+/// The plane fitted around one cell with the rim window it starts from, and how far it
+/// passes from the 3x3 patch under the cell: everything of a rim contact that depends on the
+/// cell alone, not on the rim line.
+#[derive(Debug, Clone, Copy, Default)]
+struct RimFit {
+    /// The window's half-size, cells.
+    half: u32,
+    /// Whether the window's points fit a plane (`centroid` and `normal` are valid).
+    fitted: bool,
+    centroid: [f64; 3],
+    normal: [f64; 3],
+    /// The plane's signed distance from the patch's centroid, metres.
+    patch_offset_m: f64,
+}
+
+/// The rim fits of one tensor's summed-area tables, each computed once per frame.
+///
+/// A full seal map measures every target cell's rim at eight points, and each lands on a
+/// target cell whose window fit (an eigen-solve) does not depend on the rim line. Adjacent
+/// cups share those cells, so the map computed each fit about eight times; with this memo
+/// once. It is tied to the tables it was filled from ([`NormalMap::tables_id`]): a new
+/// frame's tables start it afresh, with no reset to forget. Allocated at start-up (about 4
+/// MiB), by the stages that score whole maps.
+pub struct RimPlanes {
+    /// The tables the fits belong to (0: none yet).
+    tables_id: u64,
+    /// Fits stamped with this generation are this frame's.
+    generation: u32,
+    stamp: Vec<u32>,
+    fits: Vec<RimFit>,
+}
+
+impl Default for RimPlanes {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl RimPlanes {
+    /// Allocate for a 256x256 grid.
+    pub fn new() -> Self {
+        Self {
+            tables_id: 0,
+            generation: 0,
+            stamp: vec![0; GRID_CELLS],
+            fits: vec![RimFit::default(); GRID_CELLS],
         }
     }
 
-    /// The height along `a` of the plane fitted around `cell` where the rim line meets it;
-    /// `None` when the window's plane misses `centre` (the 3x3 patch around the cell) by
-    /// more than the tolerance: the window took in a second face.
-    fn fitted_height(
-        &self,
+    /// The fit at `cell` with window half-size `half` on the tables `tables_id`, from
+    /// `compute` the first time this frame.
+    fn get_or_fit(
+        &mut self,
+        tables_id: u64,
         cell: usize,
         half: usize,
-        (q, centre): ([f32; 3], [f64; 3]),
-        rim: [f32; 3],
-        a: [f32; 3],
-    ) -> Option<f32> {
-        let (s, reference) = self.moments(cell, half, q);
-        let (m, n) = match plane_from_moments(&s, reference) {
-            Some((m, Some(n))) => (m, n),
-            _ => return None,
-        };
+        compute: impl FnOnce() -> RimFit,
+    ) -> RimFit {
+        if tables_id != self.tables_id {
+            self.tables_id = tables_id;
+            self.generation = self.generation.wrapping_add(1);
+            if self.generation == 0 {
+                self.stamp.fill(0);
+                self.generation = 1;
+            }
+        }
+        if self.stamp[cell] == self.generation && self.fits[cell].half == half as u32 {
+            return self.fits[cell];
+        }
+        let fit = compute();
+        self.stamp[cell] = self.generation;
+        self.fits[cell] = fit;
+        fit
+    }
+}
+
+/// Moment sums of the target points in the window of half-size `half` around `cell`, and
+/// the point they are taken about.
+fn window_moments(
+    t: &CropTensor,
+    moments: FitMoments,
+    cell: usize,
+    half: usize,
+    q: [f32; 3],
+) -> ([f64; 10], [f32; 3]) {
+    let (r, c) = (cell / GRID, cell % GRID);
+    let window = (
+        r.saturating_sub(half),
+        c.saturating_sub(half),
+        (r + half + 1).min(GRID),
+        (c + half + 1).min(GRID),
+    );
+    match moments {
+        FitMoments::Tables(map) => (
+            map.window_moments(window.0, window.1, window.2, window.3),
+            map.reference(),
+        ),
+        FitMoments::Direct => (window_moments_direct(t, window, q), q),
+    }
+}
+
+/// The centroid of the 3x3 patch around `cell` (its point `q` when the patch has fewer than
+/// three).
+fn patch_centroid(t: &CropTensor, moments: FitMoments, cell: usize, q: [f32; 3]) -> [f64; 3] {
+    let (patch, reference) = window_moments(t, moments, cell, 1, q);
+    centroid_from_moments(&patch, reference).unwrap_or([q[0] as f64, q[1] as f64, q[2] as f64])
+}
+
+/// The plane fitted to the window of half-size `half` around `cell`, measured against the
+/// patch centroid `centre`.
+fn rim_fit(
+    t: &CropTensor,
+    moments: FitMoments,
+    cell: usize,
+    half: usize,
+    q: [f32; 3],
+    centre: [f64; 3],
+) -> RimFit {
+    let (s, reference) = window_moments(t, moments, cell, half, q);
+    match plane_from_moments(&s, reference) {
+        Some((m, Some(n))) => RimFit {
+            half: half as u32,
+            fitted: true,
+            centroid: m,
+            normal: n,
+            patch_offset_m: n[0] * (centre[0] - m[0])
+                + n[1] * (centre[1] - m[1])
+                + n[2] * (centre[2] - m[2]),
+        },
+        _ => RimFit {
+            half: half as u32,
+            ..RimFit::default()
+        },
+    }
+}
+
+impl RimFit {
+    /// The height along `a` where the rim line through `rim` meets the plane; `None` without
+    /// a plane, when the plane is too steep to intersect, or when it misses the patch under
+    /// the rim by more than the tolerance (the window took in a second face).
+    fn height(&self, rim: [f32; 3], a: [f32; 3]) -> Option<f32> {
+        if !self.fitted {
+            return None;
+        }
+        let (m, n) = (self.centroid, self.normal);
         let f = |v: [f32; 3]| [v[0] as f64, v[1] as f64, v[2] as f64];
         let (a64, rim64) = (f(a), f(rim));
         let na = n[0] * a64[0] + n[1] * a64[1] + n[2] * a64[2];
-        let off = n[0] * (centre[0] - m[0]) + n[1] * (centre[1] - m[1]) + n[2] * (centre[2] - m[2]);
-        if na.abs() < MIN_FIT_COS || off.abs() > MAX_FIT_OFFSET_M {
+        if na.abs() < MIN_FIT_COS || self.patch_offset_m.abs() > MAX_FIT_OFFSET_M {
             return None;
         }
         let d = [m[0] - rim64[0], m[1] - rim64[1], m[2] - rim64[2]];
         Some(((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / na) as f32)
+    }
+}
+
+impl TensorSurface<'_> {
+    /// The rim window's first fit at `cell` (point `q`), from the memo when there is one.
+    fn first_fit(&mut self, cell: usize, half: usize, q: [f32; 3]) -> RimFit {
+        let (t, moments) = (self.tensor, self.moments);
+        let compute = || {
+            rim_fit(
+                t,
+                moments,
+                cell,
+                half,
+                q,
+                patch_centroid(t, moments, cell, q),
+            )
+        };
+        match (moments, self.planes.as_deref_mut()) {
+            (FitMoments::Tables(map), Some(planes)) => {
+                planes.get_or_fit(map.tables_id(), cell, half, compute)
+            }
+            _ => compute(),
+        }
     }
 }
 
@@ -360,19 +549,21 @@ impl RimSurface for TensorSurface<'_> {
         // took in a second face shrinks; the sample's own height is the last resort.
         let mut half = ((self.fit_radius_m / cell_size_at(t, q[2]).max(1e-6)).ceil() as usize)
             .clamp(1, MAX_FIT_HALF);
-        let (patch, reference) = self.moments(cell, 1, q);
-        let centre = match plane_from_moments(&patch, reference) {
-            Some((m, _)) => m,
-            None => [q[0] as f64, q[1] as f64, q[2] as f64],
-        };
-        let height_m = loop {
-            if let Some(h) = self.fitted_height(cell, half, (q, centre), rim, a) {
-                break h;
+        let height_m = match self.first_fit(cell, half, q).height(rim, a) {
+            Some(h) => h,
+            None => {
+                let centre = patch_centroid(t, self.moments, cell, q);
+                loop {
+                    if half <= 1 {
+                        break dot(sub(q, rim), a);
+                    }
+                    half /= 2;
+                    if let Some(h) = rim_fit(t, self.moments, cell, half, q, centre).height(rim, a)
+                    {
+                        break h;
+                    }
+                }
             }
-            if half <= 1 {
-                break dot(sub(q, rim), a);
-            }
-            half /= 2;
         };
         Some(RimContact {
             height_m,
@@ -388,6 +579,7 @@ pub fn seal_score_along(t: &CropTensor, p: [f32; 3], a: [f32; 3], params: &SealP
         tensor: t,
         moments: FitMoments::Direct,
         fit_radius_m: params.rim_fit_radius_m,
+        planes: None,
     };
     deform_score(&mut surface, p, normalize(a), params)
 }
@@ -395,7 +587,7 @@ pub fn seal_score_along(t: &CropTensor, p: [f32; 3], a: [f32; 3], params: &SealP
 /// The DexNet-style scorer's S_deform at `p` with outward normal `n` (unit, toward the
 /// camera): approach a = -n, 0 beyond the optical-axis limit.
 pub fn seal_score(t: &CropTensor, p: [f32; 3], n: [f32; 3], params: &SealParams) -> f32 {
-    seal_score_with(t, p, n, params, FitMoments::Direct)
+    seal_score_with(t, p, n, params, FitMoments::Direct, None)
 }
 
 fn seal_score_with(
@@ -404,6 +596,7 @@ fn seal_score_with(
     n: [f32; 3],
     params: &SealParams,
     moments: FitMoments,
+    planes: Option<&mut RimPlanes>,
 ) -> f32 {
     let approach = scale(n, -1.0);
     let optical_cos = approach[2] / dot(approach, approach).sqrt();
@@ -415,6 +608,7 @@ fn seal_score_with(
         tensor: t,
         moments,
         fit_radius_m: params.rim_fit_radius_m,
+        planes,
     };
     deform_score(&mut surface, p, normalize(approach), params)
 }
@@ -439,12 +633,20 @@ pub fn seal_force_n(s_deform: f32) -> Option<(f32, f32)> {
 }
 
 /// The seal scorer's map: S_deform times the gravity-wrench resistance at every target cell
-/// with a normal; 0 elsewhere. `normals` must have been computed on `t`.
-pub fn seal_map(t: &CropTensor, normals: &NormalMap, params: &SealParams, out: &mut [f32]) {
+/// with a normal; 0 elsewhere. `normals` must have been computed on `t`. `planes` memoises
+/// the rim fits (the same map, bit for bit, at a fraction of the cost); `None` computes
+/// every fit afresh.
+pub fn seal_map(
+    t: &CropTensor,
+    normals: &NormalMap,
+    mut planes: Option<&mut RimPlanes>,
+    params: &SealParams,
+    out: &mut [f32],
+) {
     let com = target_centroid(normals);
     for (cell, o) in out.iter_mut().enumerate().take(GRID_CELLS) {
         *o = match normals.get(cell) {
-            Some(n) => seal_quality(t, normals, cell, n, com, params),
+            Some(n) => seal_quality(t, normals, planes.as_deref_mut(), cell, n, com, params),
             None => 0.0,
         };
     }
@@ -459,11 +661,12 @@ pub fn target_centroid(normals: &NormalMap) -> Option<[f32; 3]> {
 }
 
 /// One cell's value of [`seal_map`]: S_deform along minus the normal `n` (fits from
-/// `normals`' tables) times the gravity-wrench resistance about `com`; 0 off the target or
-/// without a centroid.
+/// `normals`' tables, memoised in `planes` when given) times the gravity-wrench resistance
+/// about `com`; 0 off the target or without a centroid.
 pub fn seal_quality(
     t: &CropTensor,
     normals: &NormalMap,
+    planes: Option<&mut RimPlanes>,
     cell: usize,
     n: [f32; 3],
     com: Option<[f32; 3]>,
@@ -472,7 +675,7 @@ pub fn seal_quality(
     match com {
         Some(com) if is_target_surface(t, cell) => {
             let p = t.point(cell);
-            let s = seal_score_with(t, p, n, params, FitMoments::Tables(normals));
+            let s = seal_score_with(t, p, n, params, FitMoments::Tables(normals), planes);
             s * wrench_resistance(p, scale(n, -1.0), com, params.wrench_mass_kg)
         }
         _ => 0.0,
@@ -573,7 +776,7 @@ mod tests {
         let mut map = NormalMap::new();
         map.compute(&t, 0.025);
         let mut out = vec![0.0f32; GRID_CELLS];
-        seal_map(&t, &map, &params(), &mut out);
+        seal_map(&t, &map, None, &params(), &mut out);
         let mut worst = 1.0f32;
         for r in (60..200).step_by(10) {
             for c in (60..200).step_by(10) {
@@ -654,6 +857,115 @@ mod tests {
         assert_eq!(score_at(&t, 128, 128 - 14), 0.0);
         // 30 mm from the edge: the whole rim is on the target.
         assert!(score_at(&t, 128, 128 - 42) > 0.99);
+    }
+
+    #[test]
+    fn memoised_rim_fits_give_the_fresh_map_bit_for_bit() {
+        // Frames whose rim windows shrink at edges (a box's top edge, a face cut off) and
+        // curve (a cylinder), with noise, all through one normal map and one memo, twice
+        // over: each frame's memoised map is the fresh one to the bit, so a frame never
+        // reads the fits of the one before.
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let noise = rand_distr::Normal::new(0.0f32, 0.0009).unwrap();
+        let jitter: Vec<f32> = (0..GRID_CELLS).map(|_| noise.sample(&mut rng)).collect();
+        let noisy = move |f: fn(f32, f32) -> Option<f32>| {
+            let jitter = jitter.clone();
+            tensor(move |dx, dy| {
+                let (c, r) = ((dx * FX + 128.0).round(), (dy * FX + 128.0).round());
+                let k = (r.clamp(0.0, 255.0) as usize) * GRID + c.clamp(0.0, 255.0) as usize;
+                f(dx, dy).map(|z| z + jitter[k])
+            })
+        };
+        let frames = [
+            noisy(|_, dy| {
+                Some(if dy < -0.02 {
+                    0.5 + 4.0 * (-dy - 0.02)
+                } else {
+                    0.5
+                })
+            }),
+            cylinder(0.03, 0.45),
+            noisy(|dx, _| (dx < 0.05).then_some(0.5 / (1.0 - 0.3 * dx))),
+        ];
+        let mut params = params();
+        params.min_cos_optical = 0.0;
+        let mut normals = NormalMap::new();
+        let mut planes = RimPlanes::new();
+        let (mut fresh, mut memo) = (vec![0.0f32; GRID_CELLS], vec![0.0f32; GRID_CELLS]);
+        let (mut partial, mut sealing) = (0, 0);
+        for _round in 0..2 {
+            for t in &frames {
+                normals.compute(t, 0.01);
+                seal_map(t, &normals, None, &params, &mut fresh);
+                seal_map(t, &normals, Some(&mut planes), &params, &mut memo);
+                let differing = (0..GRID_CELLS)
+                    .filter(|&c| fresh[c].to_bits() != memo[c].to_bits())
+                    .count();
+                assert_eq!(differing, 0, "cells whose memoised score differs");
+                partial += fresh.iter().filter(|&&v| v > 0.05 && v < 0.95).count();
+                sealing += fresh.iter().filter(|&&v| v >= 0.95).count();
+            }
+        }
+        assert!(
+            partial > 1000 && sealing > 1000,
+            "the frames have partial and full seals: {partial}, {sealing}"
+        );
+    }
+
+    #[test]
+    fn the_nearest_first_scan_finds_the_full_scans_cell() {
+        // The full square scan the sorted walk replaced: the nearest target cell, the first
+        // in row-major order among the equally near.
+        fn full_scan(t: &CropTensor, cell: usize, radius: i32) -> Option<usize> {
+            if is_target_surface(t, cell) {
+                return Some(cell);
+            }
+            let (r0, c0) = ((cell / GRID) as i32, (cell % GRID) as i32);
+            let mut best: Option<(i32, usize)> = None;
+            for dr in -radius..=radius {
+                for dc in -radius..=radius {
+                    let (r, c) = (r0 + dr, c0 + dc);
+                    if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+                        continue;
+                    }
+                    let k = r as usize * GRID + c as usize;
+                    let d = dr * dr + dc * dc;
+                    if is_target_surface(t, k) && best.is_none_or(|(bd, _)| d < bd) {
+                        best = Some((d, k));
+                    }
+                }
+            }
+            best.map(|(_, k)| k)
+        }
+        // Sparse random target cells (ties at equal distance are common) and the grid's
+        // borders.
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut t = tensor(|_, _| Some(0.5));
+        for cell in 0..GRID_CELLS {
+            if rng.random::<f32>() > 0.01 {
+                t.data[3 * GRID_CELLS + cell] = 0.0;
+            }
+        }
+        let (mut found, mut none) = (0, 0);
+        for cell in (0..GRID_CELLS).step_by(7) {
+            for radius in [1, 3, 8] {
+                let ours = nearest_target_cell(&t, cell, radius);
+                assert_eq!(
+                    ours,
+                    full_scan(&t, cell, radius),
+                    "cell {cell}, radius {radius}"
+                );
+                if ours.is_some() {
+                    found += 1;
+                } else {
+                    none += 1;
+                }
+            }
+        }
+        assert!(found > 1000 && none > 1000, "found {found}, none {none}");
     }
 
     #[test]

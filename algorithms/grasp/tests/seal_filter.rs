@@ -56,7 +56,8 @@ fn quality_map(cfg: &Config, t: &CropTensor, any_angle: bool) -> Vec<f32> {
         params.min_cos_optical = 0.0;
     }
     let mut map = vec![0.0f32; GRID_CELLS];
-    seal_map(t, &normals, &params, &mut map);
+    // Every fit afresh: the reference the filter's memoised fits must match.
+    seal_map(t, &normals, None, &params, &mut map);
     map
 }
 

@@ -21,7 +21,7 @@ use dynamo_contract::{GRID, GRID_CELLS};
 use dynamo_grasp::approach::{best_trial, tilted, trial_offsets};
 use dynamo_grasp::normals::NormalMap;
 use dynamo_grasp::planner::ReachPlanner;
-use dynamo_grasp::seal::{seal_map, SealParams};
+use dynamo_grasp::seal::{seal_map, RimPlanes, SealParams};
 use dynamo_rt_config::Config;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -84,6 +84,7 @@ pub const ANGLE_LABEL_CHANNELS: usize = 3;
 pub struct Labeller {
     rig: GraspRig,
     normals: NormalMap,
+    planes: RimPlanes,
     seal: Vec<f32>,
     params: SealParams,
     normal_radius_m: f32,
@@ -95,6 +96,7 @@ impl Labeller {
         Self {
             rig: GraspRig::from_config(cfg),
             normals: NormalMap::new(),
+            planes: RimPlanes::new(),
             seal: vec![0.0; GRID_CELLS],
             params: SealParams::from_config(cfg),
             normal_radius_m: cfg.infer.normal_radius_m as f32,
@@ -109,7 +111,13 @@ impl Labeller {
     ) -> Vec<(usize, CandidateSource, f32)> {
         let t = &*ep.tensor;
         self.normals.compute(t, self.normal_radius_m);
-        seal_map(t, &self.normals, &self.params, &mut self.seal);
+        seal_map(
+            t,
+            &self.normals,
+            Some(&mut self.planes),
+            &self.params,
+            &mut self.seal,
+        );
         let g = sim.grid_spacing_m;
         // Bin -> (distance to the bin centre, cell).
         let mut bins: BTreeMap<(i32, i32), (f32, usize)> = BTreeMap::new();
