@@ -449,6 +449,8 @@ fn order_power_matches_exchangeable_and_certain_orders() {
         "--json".as_ref(),
         "--set-scenes".as_ref(),
         "260".as_ref(),
+        "--bootstrap".as_ref(),
+        "3000".as_ref(),
     ]);
     assert!(
         out.status.success(),
@@ -479,6 +481,23 @@ fn order_power_matches_exchangeable_and_certain_orders() {
         thesis > 10.0 * one && thesis < 0.9,
         "P(order | thesis' rates) {thesis}"
     );
+    // Resampled sets agree with the normal approximation: 3 000 sets give a standard error of
+    // 0.0017 at 1/120 and 0.008 at the thesis' rates.
+    let boot = |h: &str| {
+        v["hypotheses"][h]["sets"]["260"]["one_set_bootstrap"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        (boot("measured") - 1.0 / 120.0).abs() < 0.007,
+        "bootstrap P(order) {}",
+        boot("measured")
+    );
+    assert!(
+        (boot("thesis") - thesis).abs() < 0.04,
+        "bootstrap {} against normal {thesis}",
+        boot("thesis")
+    );
     // Each pair's chance is the normal one of a 260-scene mean of the per-scene
     // differences: Full - MSR's gap 1.30 points over its standard error.
     let d: Vec<f64> = exchangeable
@@ -503,7 +522,12 @@ fn order_power_matches_exchangeable_and_certain_orders() {
         .collect();
     let csv = dir.join("ordered.csv");
     write_scenes_csv(&csv, &ordered);
-    let out = order_power(&[csv.as_os_str(), "--json".as_ref()]);
+    let out = order_power(&[
+        csv.as_os_str(),
+        "--json".as_ref(),
+        "--bootstrap".as_ref(),
+        "50".as_ref(),
+    ]);
     assert!(
         out.status.success(),
         "{}",
@@ -515,6 +539,11 @@ fn order_power_matches_exchangeable_and_certain_orders() {
         assert_eq!(set["one_set"].as_f64(), Some(1.0), "{n} scenes: {v}");
         assert_eq!(
             set["two_disjoint_sets"].as_f64(),
+            Some(1.0),
+            "{n} scenes: {v}"
+        );
+        assert_eq!(
+            set["one_set_bootstrap"].as_f64(),
             Some(1.0),
             "{n} scenes: {v}"
         );

@@ -18,8 +18,10 @@ true rates at
 
 and draws the four neighbour differences of an n-scene set `--draws` times. It prints the
 probability that the order holds on one set and on two disjoint sets (independent sets: the
-square), and each pair's own probability (normal, no sampling). Stdlib only: table34.py
-imports it for its report, and it runs without the training environment.
+square), and each pair's own probability (normal, no sampling). `--bootstrap SETS` checks
+the normal approximation by resampling sets from the measured scenes themselves, shifted to
+each hypothesis' rates. Stdlib only: table34.py imports it for its report, and it runs
+without the training environment.
 """
 
 import argparse
@@ -119,15 +121,37 @@ def pair_probability(d: float, var: float, scenes: int) -> float:
     return 0.5 * (1.0 + math.erf(d / (sd * math.sqrt(2.0))))
 
 
-def analyse(rows: list[list[float]], scene_counts: list[int], draws: int, seed: int) -> dict:
+def bootstrap_order_probability(rows: list[list[float]], shift: list[float], scenes: int,
+                                draws: int, seed: int) -> float:
+    """The same chance without the normal approximation: sets of `scenes` scenes drawn with
+    replacement from the measured ones, each method's mean moved by `shift` (to the
+    hypothesis' rates)."""
+    rng = random.Random(seed)
+    k = len(shift)
+    held = 0
+    for _ in range(draws):
+        sums = [0.0] * k
+        for _ in range(scenes):
+            r = rows[rng.randrange(len(rows))]
+            for j in range(k):
+                sums[j] += r[j]
+        m = [sums[j] / scenes + shift[j] for j in range(k)]
+        held += all(m[j] > m[j + 1] for j in range(k - 1))
+    return held / draws
+
+
+def analyse(rows: list[list[float]], scene_counts: list[int], draws: int, seed: int,
+            bootstrap: int = 0) -> dict:
     """For each true-rate hypothesis and set size: the order's probability on one set and on
-    two disjoint sets, and each neighbour pair's."""
+    two disjoint sets, and each neighbour pair's; with `bootstrap` > 0 also the one-set
+    chance from that many resampled sets."""
     measured, cov = mean_and_covariance(rows)
     hypotheses = {"thesis": [t / 100 for _, _, t in THESIS], "measured": measured}
-    out = {"scenes_measured": len(rows), "draws": draws, "methods": METHODS,
-           "measured_rates": measured, "hypotheses": {}}
+    out = {"scenes_measured": len(rows), "draws": draws, "bootstrap_draws": bootstrap,
+           "methods": METHODS, "measured_rates": measured, "hypotheses": {}}
     for name, mean in hypotheses.items():
         d_mean, d_cov = neighbour_differences(mean, cov)
+        shift = [a - b for a, b in zip(mean, measured)]
         per_size = {}
         for n in scene_counts:
             one = order_probability(d_mean, d_cov, n, draws, seed)
@@ -136,6 +160,8 @@ def analyse(rows: list[list[float]], scene_counts: list[int], draws: int, seed: 
                 "two_disjoint_sets": one * one,
                 "pairs": [pair_probability(d_mean[i], d_cov[i][i], n) for i in range(len(d_mean))],
             }
+            if bootstrap > 0:
+                per_size[str(n)]["one_set_bootstrap"] = bootstrap_order_probability(rows, shift, n, bootstrap, seed)
         out["hypotheses"][name] = {"rates": mean, "differences": d_mean, "sets": per_size}
     return out
 
@@ -155,6 +181,11 @@ def markdown(result: dict) -> str:
     for name, h in result["hypotheses"].items():
         cells = " | ".join(f"{h['sets'][n]['one_set']:.2f} | {h['sets'][n]['two_disjoint_sets']:.2f}" for n in sizes)
         lines.append(f"| {labels[name]} | {cells} |")
+    if result["bootstrap_draws"]:
+        lines += ["", f"One set's chance from {result['bootstrap_draws']} sets resampled from the measured scenes "
+                  "(no normal approximation): " + "; ".join(
+                      f"{labels[name]} rates, {n} scenes: {h['sets'][n]['one_set_bootstrap']:.3f}"
+                      for name, h in result["hypotheses"].items() for n in sizes) + "."]
     lines += ["", "Each neighbour pair's own chance of coming out in the thesis' order:", "",
               "| pair | " + " | ".join(f"thesis' rates, {n} | measured, {n}" for n in sizes) + " |",
               "|---|" + "---:|---:|" * len(sizes)]
@@ -172,18 +203,22 @@ def main() -> int:
     ap.add_argument("--set-scenes", type=int, action="append", help="set size to assess, repeatable (default 260, 2000)")
     ap.add_argument("--draws", type=int, default=100_000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bootstrap", type=int, default=0, metavar="SETS",
+                    help="also resample this many sets of scenes (no normal approximation; slow: ~1 min per 10 000 sets of 260)")
     ap.add_argument("--json", action="store_true", help="print the numbers as JSON instead of markdown")
     args = ap.parse_args()
     if args.grasps < 1:
         ap.error(f"--grasps {args.grasps}: at least 1")
     if args.draws < 1:
         ap.error(f"--draws {args.draws}: at least 1")
+    if args.bootstrap < 0:
+        ap.error(f"--bootstrap {args.bootstrap}: 0 (off) or more")
     sizes = args.set_scenes or [260, 2000]
     if any(n < 1 for n in sizes):
         ap.error(f"--set-scenes {min(sizes)}: at least 1")
     try:
         rows = [r for p in args.scenes_csv for r in read_scenes(p, args.grasps)]
-        result = analyse(rows, sizes, args.draws, args.seed)
+        result = analyse(rows, sizes, args.draws, args.seed, args.bootstrap)
     except (OSError, ValueError, KeyError) as e:
         print(f"order_power: {e}", file=sys.stderr)
         return 1
