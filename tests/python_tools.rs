@@ -414,6 +414,20 @@ fn order_power(args: &[&std::ffi::OsStr]) -> std::process::Output {
         .expect("python3 runs")
 }
 
+/// order_power.py's JSON for the table `csv` with the further arguments `args`; it must
+/// succeed.
+fn order_power_json(csv: &std::path::Path, args: &[&str]) -> serde_json::Value {
+    let mut all: Vec<&std::ffi::OsStr> = vec![csv.as_os_str(), "--json".as_ref()];
+    all.extend(args.iter().map(std::ffi::OsStr::new));
+    let out = order_power(&all);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 /// The order's chance for methods that are exchangeable (every scene's results appear under
 /// all 120 orderings of the methods): each strict order of five is equally likely, 1/120,
 /// and each pair is a coin toss. Methods that differ by whole grasps on every scene (no
@@ -444,20 +458,7 @@ fn order_power_matches_exchangeable_and_certain_orders() {
         .collect();
     let csv = dir.join("exchangeable.csv");
     write_scenes_csv(&csv, &exchangeable);
-    let out = order_power(&[
-        csv.as_os_str(),
-        "--json".as_ref(),
-        "--set-scenes".as_ref(),
-        "260".as_ref(),
-        "--bootstrap".as_ref(),
-        "3000".as_ref(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = order_power_json(&csv, &["--set-scenes", "260", "--bootstrap", "3000"]);
     let measured = &v["hypotheses"]["measured"]["sets"]["260"];
     let one = measured["one_set"].as_f64().unwrap();
     // 100 000 draws: the estimate's standard error at 1/120 is 0.0003.
@@ -522,18 +523,7 @@ fn order_power_matches_exchangeable_and_certain_orders() {
         .collect();
     let csv = dir.join("ordered.csv");
     write_scenes_csv(&csv, &ordered);
-    let out = order_power(&[
-        csv.as_os_str(),
-        "--json".as_ref(),
-        "--bootstrap".as_ref(),
-        "50".as_ref(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = order_power_json(&csv, &["--bootstrap", "50"]);
     for n in ["260", "2000"] {
         let set = &v["hypotheses"]["measured"]["sets"][n];
         assert_eq!(set["one_set"].as_f64(), Some(1.0), "{n} scenes: {v}");

@@ -126,9 +126,8 @@ def train_all(args, data: Path, models_dir: Path) -> None:
         raise RuntimeError("training failed:\n" + "\n".join(failed))
 
 
-def scene_rates(path: Path, grasps: int) -> dict[str, list[float]]:
-    """Per method, each scene's success rate, from eval-scenes.csv."""
-    rows = order_power.read_scenes(path, grasps)
+def scene_rates(rows: list[list[float]]) -> dict[str, list[float]]:
+    """Per method, each scene's success rate, from `order_power.read_scenes`' rows."""
     return {m: [r[j] for r in rows] for j, m in enumerate(order_power.METHODS)}
 
 
@@ -142,7 +141,8 @@ def paired(a: list[float], b: list[float]) -> tuple[float, float]:
 
 
 def report(args, sets: list[tuple[int, int]]) -> str:
-    rates = {s: scene_rates(args.out / f"eval-{s}" / "eval-scenes.csv", args.grasps) for s, _ in sets}
+    rows = {s: order_power.read_scenes(args.out / f"eval-{s}" / "eval-scenes.csv", args.grasps) for s, _ in sets}
+    rates = {s: scene_rates(rows[s]) for s, _ in sets}
     head = " | ".join(f"seeds {s}.. ({n})" for s, n in sets)
     if args.models is None:
         trained = (f"{args.scenes_label}, {args.epochs} epochs ({args.arch} width {args.width}, "
@@ -173,7 +173,7 @@ def report(args, sets: list[tuple[int, int]]) -> str:
     lines += ["", "`*`: the interval excludes 0.", "", "The thesis' order " + "; ".join(
         f"on seeds {s}..: {'holds' if holds[s] else 'does not hold'}" for s, _ in sets) + "."]
     # How much one set's order says: its chance under the thesis' rates and under ours.
-    pooled = [r for s, _ in sets for r in order_power.read_scenes(args.out / f"eval-{s}" / "eval-scenes.csv", args.grasps)]
+    pooled = [r for s, _ in sets for r in rows[s]]
     sizes = sorted({n for _, n in sets})
     lines += ["", order_power.markdown(order_power.analyse(pooled, sizes, draws=100_000, seed=0)).rstrip("\n")]
     return "\n".join(lines) + "\n"
