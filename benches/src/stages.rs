@@ -372,6 +372,16 @@ pub fn reach_bench(cfg: &Config, iterations: usize) -> StageBench {
         planner.plan(&c[..*n], q, &state, &mut decision);
         black_box(&decision);
     });
+    // The same candidates with every roll checking the tool chain from its own joints.
+    let mut every_roll = ReachPlanner::new(cfg);
+    every_roll.set_roll_pruning(false);
+    let mut k = 0;
+    let every_roll_t = time_n(iterations, 5, || {
+        let (c, n, q) = &sets[k % sets.len()];
+        k += 1;
+        every_roll.plan(&c[..*n], q, &state, &mut decision);
+        black_box(&decision);
+    });
     let target = cfg.robot.home_pose_rad.map(|q| q + 0.3);
     let ruckig_t = time_n(iterations, 5, || {
         black_box(planner.trajectory_to(&state, &target).ok());
@@ -397,6 +407,10 @@ pub fn reach_bench(cfg: &Config, iterations: usize) -> StageBench {
                 latency: reach_t.summary(),
             },
             Timing {
+                name: "reach stage, tool chain checked at every roll".into(),
+                latency: every_roll_t.summary(),
+            },
+            Timing {
                 name: "ruckig calculate + 65 limit samples".into(),
                 latency: ruckig_t.summary(),
             },
@@ -405,9 +419,15 @@ pub fn reach_bench(cfg: &Config, iterations: usize) -> StageBench {
                 latency: decide_t.summary(),
             },
         ],
-        ratios: vec![(
-            "whole decision p50 / reach stage p50".into(),
-            decide_p50 / reach_p50,
-        )],
+        ratios: vec![
+            (
+                "whole decision p50 / reach stage p50".into(),
+                decide_p50 / reach_p50,
+            ),
+            (
+                "reach stage p99, tool chain at every roll / once per candidate".into(),
+                every_roll_t.summary().p99_us / reach_t.summary().p99_us,
+            ),
+        ],
     }
 }

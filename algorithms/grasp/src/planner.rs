@@ -15,7 +15,11 @@
 //!    the previous sample's branch, and a jump or |sin q5|, |sin q3| below 0.05 is `singular`;
 //! 5. every sample of both straight moves, and of the joint-space trajectory, keeps the arm's
 //!    and the tool's links clear of the pod ([`dynamo_geometry::collision`]; `collision`, with the link
-//!    and wall reported);
+//!    and wall reported). On the straight moves the tool chain (cup, rod, EPick body) is
+//!    checked once per candidate, not once per roll: its cylinders sit on the approach axis,
+//!    so the roll about it does not move them ([`ToolPath`]); when they hit anywhere on the
+//!    path every roll fails, and only the last roll, whose failure is the one reported, is
+//!    followed;
 //! 6. a jerk-limited trajectory (ruckig, one direct calculation) from the current joint state
 //!    to the entry, sampled against the position limits ruckig does not enforce
 //!    (`trajectory_error`).
@@ -41,6 +45,46 @@ const TRAJECTORY_CHECKS: usize = 64;
 /// The cup's face may touch the object: the cup is checked up to this short of its face,
 /// metres.
 const CUP_FACE_ALLOWANCE_M: f64 = 0.002;
+/// Most samples of one candidate's Cartesian path: the entry, then up to 64 on the entry path
+/// and 64 on the approach (`reach.approach_samples` <= 64, checked when the config loads).
+const MAX_PATH_SAMPLES: usize = 1 + 2 * 64;
+/// The tool chain's links in [`LinkShapes`]: the first three, tool tip first.
+const TOOL_LINKS: usize = 3;
+
+/// The tool chain's contacts along one candidate's Cartesian path, shared by its rolls.
+///
+/// The cup, the rod and the EPick body are cylinders on the tool axis, and the TCP is on that
+/// axis (the flange -> TCP transform is a translation along it). At a sample of the entry
+/// path or the approach, the TCP position and the tool axis are the same for every roll about
+/// the approach (the orientation is turned from the bin axis onto v, whatever the roll), so
+/// where the tool chain is, and whether it touches the pod, is too. It is computed once per
+/// candidate from the commanded path, and a hit anywhere on the path fails every roll.
+#[derive(Debug, Clone, Copy)]
+struct ToolPath {
+    /// First tool link (tool tip first) and wall at each sample: 0 the entry, 1..=n the entry
+    /// path (when there is one), n+1..=2n the approach.
+    hits: [Option<Contact>; MAX_PATH_SAMPLES],
+    /// Some sample that every roll passes through, unless it fails before, hits.
+    blocked: bool,
+}
+
+impl ToolPath {
+    const CLEAR: ToolPath = ToolPath {
+        hits: [None; MAX_PATH_SAMPLES],
+        blocked: false,
+    };
+}
+
+/// The roll-free points of a candidate's motion (base frame).
+struct PathPoints {
+    /// The TCP at the pre-grasp, `pregrasp_m` back from p along v.
+    pre_t: Vector3<f64>,
+    /// The TCP at the entry, on the bin axis through the pre-grasp.
+    entry_t: Vector3<f64>,
+    /// How far the entry lies back from the pre-grasp along the bin axis, m (0: the
+    /// pre-grasp is already in front of the opening, and there is no entry path).
+    back_m: f64,
+}
 
 /// One trajectory sample: time (s), positions, velocities, accelerations.
 pub type TrajectorySample = (f64, Vec<f64>, Vec<f64>, Vec<f64>);
@@ -208,6 +252,10 @@ pub struct ReachPlanner {
     last_contact: Option<Contact>,
     last_phase: ReachPhase,
     last_joints: Option<Joints>,
+    /// The tool chain along the current candidate's path ([`ToolPath`]).
+    tool_path: ToolPath,
+    /// Check the tool chain once per candidate and skip the rolls it fails (default on).
+    roll_pruning: bool,
     /// Counts of every candidate outcome so far.
     pub counts: ReachCounts,
 }
@@ -262,8 +310,20 @@ impl ReachPlanner {
             last_contact: None,
             last_phase: ReachPhase::Grasp,
             last_joints: None,
+            tool_path: ToolPath::CLEAR,
+            roll_pruning: r.approach_samples <= MAX_PATH_SAMPLES / 2,
             counts: ReachCounts::default(),
         }
+    }
+
+    /// Check the tool chain once per candidate and follow only the last roll when it hits
+    /// ([`ToolPath`]; on by default). Off, every roll checks every link from its own joints,
+    /// as before the tool chain was shared: for the check that both decide alike, and to
+    /// time the difference.
+    /// A path longer than [`ToolPath`] holds (an unvalidated `reach.approach_samples` over
+    /// 64) keeps it off.
+    pub fn set_roll_pruning(&mut self, on: bool) {
+        self.roll_pruning = on && self.approach_samples <= MAX_PATH_SAMPLES / 2;
     }
 
     /// The kinematic model.
@@ -399,8 +459,20 @@ impl ReachPlanner {
             }
         }
         let x0 = x0.normalize();
+        // Where the tool chain hits along the path, for every roll at once; when it hits,
+        // every roll fails, and only the last, whose failure is the one reported, is followed.
+        let rolls = if self.roll_pruning {
+            self.tool_path = self.trace_tool_path(&p.coords, &v);
+            if self.tool_path.blocked {
+                &ROLL_STEPS_DEG[ROLL_STEPS_DEG.len() - 1..]
+            } else {
+                &ROLL_STEPS_DEG[..]
+            }
+        } else {
+            &ROLL_STEPS_DEG[..]
+        };
         let mut failure = DecisionStatus::Unreachable;
-        for roll_deg in ROLL_STEPS_DEG {
+        for &roll_deg in rolls {
             let x = UnitQuaternion::from_axis_angle(
                 &nalgebra::Unit::new_unchecked(v),
                 roll_deg.to_radians(),
@@ -410,9 +482,11 @@ impl ReachPlanner {
                 Matrix3::from_columns(&[x, y, v]),
             ));
             let tcp = Isometry3::from_parts(Translation3::from(p.coords), rot);
-            // The reported failure is the last roll's; so are the contact and the phase.
+            // The reported failure is the last roll's; so are the contact, the phase and the
+            // joints where it stopped.
             self.last_contact = None;
             self.last_phase = ReachPhase::Grasp;
+            self.last_joints = None;
             match self.check_pose(&tcp, &v, state) {
                 Ok(plan) => return Ok(plan),
                 Err(s) => failure = s,
@@ -507,12 +581,139 @@ impl ReachPlanner {
         }
     }
 
+    /// [`Self::contact_at`] at sample `index` of the Cartesian path: the tool chain from
+    /// [`ToolPath`], the arm's links from `q` (the same link order).
+    fn path_contact_at(&mut self, q: &Joints, index: usize) -> Result<(), DecisionStatus> {
+        if !self.roll_pruning {
+            return self.contact_at(q);
+        }
+        self.last_joints = Some(*q);
+        let hit = self.tool_path.hits[index].or_else(|| {
+            let shapes = self.link_shapes(q);
+            shapes[TOOL_LINKS..]
+                .iter()
+                .zip(&ArmLink::ALL[TOOL_LINKS..])
+                .find_map(|(s, &link)| {
+                    self.pod
+                        .first_hit(s, self.clearance_m)
+                        .map(|wall| Contact { link, wall })
+                })
+        });
+        match hit {
+            Some(c) => {
+                self.last_contact = Some(c);
+                Err(DecisionStatus::Collision)
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// The pre-grasp and the entry for grasp point `p` and approach `v` (base frame): the
+    /// entry backs out along the bin axis until the cup is the margin in front of the
+    /// opening (bin x = -margin).
+    fn path_points(&self, p: &Vector3<f64>, v: &Vector3<f64>) -> PathPoints {
+        let pre_t = p - v * self.pregrasp_m;
+        let depth = (self.bin_from_base * nalgebra::Point3::from(pre_t)).x;
+        let back_m = (depth + self.entry_margin_m).max(0.0);
+        PathPoints {
+            pre_t,
+            entry_t: pre_t - self.bin_axis * back_m,
+            back_m,
+        }
+    }
+
+    /// The tool chain's cylinders with the TCP at `tcp_t` and the tool axis `axis` (base
+    /// frame), [`ArmLink::ALL`] order: [`Self::link_shapes`]' first three, from the
+    /// commanded pose instead of the joints.
+    fn tool_shapes_at(&self, tcp_t: &Vector3<f64>, axis: &Vector3<f64>) -> [LinkShape; TOOL_LINKS] {
+        let flange = tcp_t - axis * self.flange_tcp.translation.vector.z;
+        let t = &self.tool;
+        let tool = |from: f64, to: f64, radius: f64| LinkShape {
+            a: flange + axis * from,
+            b: flange + axis * to,
+            radius,
+            flat_ends: true,
+        };
+        [
+            tool(
+                t.cup_from_m,
+                t.cup_to_m - CUP_FACE_ALLOWANCE_M,
+                t.cup_radius_m,
+            ),
+            tool(t.rod_from_m, t.rod_to_m, t.rod_radius_m),
+            tool(t.body_from_m, t.body_to_m, t.body_radius_m),
+        ]
+    }
+
+    /// The first tool link (tool tip first) within its clearance of the pod, and the wall.
+    fn tool_hit(&self, shapes: &[LinkShape; TOOL_LINKS]) -> Option<Contact> {
+        shapes
+            .iter()
+            .zip(&ArmLink::ALL[..TOOL_LINKS])
+            .find_map(|(s, &link)| {
+                let clearance = if link == ArmLink::Cup {
+                    self.cup_clearance_m
+                } else {
+                    self.clearance_m
+                };
+                self.pod
+                    .first_hit(s, clearance)
+                    .map(|wall| Contact { link, wall })
+            })
+    }
+
+    /// The tool chain at every sample of the Cartesian path of grasp point `p`, approach `v`
+    /// ([`ToolPath`]), the samples [`Self::check_pose`] follows: the entry (tool along the bin
+    /// axis), the entry path (the axis turned from the bin axis onto v), the approach (along
+    /// v).
+    fn trace_tool_path(&self, p: &Vector3<f64>, v: &Vector3<f64>) -> ToolPath {
+        let mut path = ToolPath::CLEAR;
+        let pts = self.path_points(p, v);
+        let n = self.approach_samples;
+        // The entry orientation is the grasp's turned by the least rotation taking v onto the
+        // bin axis; along the entry path the orientation slerps back to the grasp's, so the
+        // tool axis is that rotation's remaining part applied to v, whatever the roll.
+        let turn = if pts.back_m > 0.0 {
+            match UnitQuaternion::rotation_between(v, &self.bin_axis) {
+                Some(r) => r,
+                // check_pose refuses every roll before its first contact check.
+                None => return path,
+            }
+        } else {
+            UnitQuaternion::identity()
+        };
+        let mut record = |i: usize, hit: Option<Contact>| {
+            path.hits[i] = hit;
+            path.blocked |= hit.is_some();
+        };
+        record(
+            0,
+            self.tool_hit(&self.tool_shapes_at(&pts.entry_t, &(turn * v))),
+        );
+        if pts.back_m > 0.0 {
+            for k in 1..=n {
+                let s = k as f64 / n as f64;
+                let axis = UnitQuaternion::identity().slerp(&turn, 1.0 - s) * v;
+                let tcp_t = pts.entry_t.lerp(&pts.pre_t, s);
+                record(k, self.tool_hit(&self.tool_shapes_at(&tcp_t, &axis)));
+            }
+        }
+        for k in 1..=n {
+            let s = k as f64 / n as f64;
+            let tcp_t = p - v * (self.pregrasp_m * (1.0 - s));
+            record(n + k, self.tool_hit(&self.tool_shapes_at(&tcp_t, v)));
+        }
+        path
+    }
+
     /// Follow a Cartesian path sampled at `n` points after `start` (`pose_at(s)`, s in
     /// (0, 1]), continuing on the IK branch of the previous sample; returns the last joints.
+    /// Sample k is path sample `first_index + k - 1` ([`ToolPath`]).
     fn follow(
         &mut self,
         start: Joints,
         n: usize,
+        first_index: usize,
         pose_at: impl Fn(f64) -> Isometry3<f64>,
     ) -> Result<Joints, DecisionStatus> {
         let mut prev = start;
@@ -529,7 +730,7 @@ impl ReachPlanner {
             {
                 return Err(DecisionStatus::Singular);
             }
-            self.contact_at(&q)?;
+            self.path_contact_at(&q, first_index + k - 1)?;
             prev = q;
         }
         Ok(prev)
@@ -541,12 +742,13 @@ impl ReachPlanner {
         v: &Vector3<f64>,
         state: &ArmState,
     ) -> Result<ReachPlan, DecisionStatus> {
-        let pre_t = tcp.translation.vector - v * self.pregrasp_m;
-        // The entry: back out along the bin axis until the cup is the margin in front of the
-        // opening (bin x = -margin), the tool turned onto the axis (least rotation).
-        let depth = (self.bin_from_base * nalgebra::Point3::from(pre_t)).x;
-        let back = (depth + self.entry_margin_m).max(0.0);
-        let entry_t = pre_t - self.bin_axis * back;
+        // The entry: back out along the bin axis, the tool turned onto the axis (least
+        // rotation).
+        let PathPoints {
+            pre_t,
+            entry_t,
+            back_m: back,
+        } = self.path_points(&tcp.translation.vector, v);
         let entry_rot = if back > 0.0 {
             UnitQuaternion::rotation_between(v, &self.bin_axis)
                 .ok_or(DecisionStatus::Unreachable)?
@@ -557,11 +759,11 @@ impl ReachPlanner {
         let entry = Isometry3::from_parts(Translation3::from(entry_t), entry_rot);
         self.last_phase = ReachPhase::Entry;
         let q_entry = self.solve_near(&entry, &state.q)?;
-        self.contact_at(&q_entry)?;
+        self.path_contact_at(&q_entry, 0)?;
         self.last_phase = ReachPhase::EntryPath;
         let n = self.approach_samples;
         let pregrasp = if back > 0.0 {
-            self.follow(q_entry, n, |s| {
+            self.follow(q_entry, n, 1, |s| {
                 Isometry3::from_parts(
                     Translation3::from(entry_t.lerp(&pre_t, s)),
                     entry_rot.slerp(&tcp.rotation, s),
@@ -572,7 +774,7 @@ impl ReachPlanner {
         };
         let standoff = self.pregrasp_m;
         self.last_phase = ReachPhase::Approach;
-        let grasp = self.follow(pregrasp, n, |s| {
+        let grasp = self.follow(pregrasp, n, n + 1, |s| {
             Isometry3::from_parts(
                 Translation3::from(tcp.translation.vector - v * (standoff * (1.0 - s))),
                 tcp.rotation,

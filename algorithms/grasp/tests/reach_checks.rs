@@ -215,3 +215,79 @@ fn a_measured_start_acceleration_beyond_the_limit_is_clamped_and_counted() {
     state.ddq[1] = f64::NAN;
     assert!(planner.trajectory_to(&state, &target).is_err());
 }
+
+/// Candidates spread over the bin: points anywhere inside it, approaches up to 70 degrees off
+/// the bin axis in every direction, so that some are planned, some hit with the tool and
+/// some with the arm.
+fn spread_candidates(planner: &ReachPlanner, cfg: &Config, n: usize) -> Vec<GraspCandidate> {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20261225);
+    let [depth, width, height] = cfg.cell.bin_size_m;
+    (0..n)
+        .map(|_| {
+            let p = [
+                rng.random_range(0.0..depth),
+                rng.random_range(-0.5 * width..0.5 * width),
+                rng.random_range(0.0..height),
+            ];
+            let tilt = rng.random_range(0.0f64..70.0).to_radians();
+            let azimuth = rng.random_range(0.0..std::f64::consts::TAU);
+            let v = [
+                tilt.cos(),
+                tilt.sin() * azimuth.cos(),
+                tilt.sin() * azimuth.sin(),
+            ];
+            candidate(planner, cfg, in_bin(cfg, p), dir_in_bin(cfg, v))
+        })
+        .collect()
+}
+
+#[test]
+fn checking_the_tool_once_per_candidate_decides_as_checking_every_roll() {
+    let cfg = Config::default();
+    let mut pruned = ReachPlanner::new(&cfg);
+    let mut every_roll = ReachPlanner::new(&cfg);
+    every_roll.set_roll_pruning(false);
+    let cam = pruned.camera_pose(&cfg.camera.observation_pose_rad);
+    let state = ArmState::at_rest(cfg.robot.home_pose_rad);
+    let (mut planned, mut tool_hits, mut arm_hits) = (0, 0, 0);
+    for (i, c) in spread_candidates(&pruned, &cfg, 1000).iter().enumerate() {
+        let a = pruned.try_candidate(c, &cam, &state);
+        let b = every_roll.try_candidate(c, &cam, &state);
+        match (&a, &b) {
+            (Ok(pa), Ok(pb)) => {
+                assert_eq!(pa.grasp, pb.grasp, "candidate {i}: grasp joints");
+                assert_eq!(pa.entry, pb.entry, "candidate {i}: entry joints");
+                assert_eq!(pa.duration_s, pb.duration_s, "candidate {i}: duration");
+                planned += 1;
+            }
+            (Err(sa), Err(sb)) => assert_eq!(sa, sb, "candidate {i}: status"),
+            _ => panic!("candidate {i}: pruned {a:?}, every roll {b:?}"),
+        }
+        assert_eq!(
+            pruned.last_contact(),
+            every_roll.last_contact(),
+            "candidate {i}: contact"
+        );
+        assert_eq!(
+            pruned.last_phase(),
+            every_roll.last_phase(),
+            "candidate {i}: phase"
+        );
+        assert_eq!(
+            pruned.last_joints(),
+            every_roll.last_joints(),
+            "candidate {i}: joints"
+        );
+        match pruned.last_contact().map(|c| c.link) {
+            Some(ArmLink::Cup | ArmLink::ToolRod | ArmLink::ToolBody) => tool_hits += 1,
+            Some(_) => arm_hits += 1,
+            None => {}
+        }
+    }
+    // The sample exercises each way a candidate ends.
+    assert!(planned >= 100, "{planned} planned");
+    assert!(tool_hits >= 200, "{tool_hits} tool-chain collisions");
+    assert!(arm_hits >= 5, "{arm_hits} arm-link collisions");
+    println!("{planned} planned, {tool_hits} tool and {arm_hits} arm collisions of 1000");
+}
