@@ -557,8 +557,13 @@ impl ReachPlanner {
 
     /// The first link (tool tip first) closer than the clearance to the pod, and the wall.
     pub fn collides(&self, q: &Joints) -> Option<Contact> {
-        let shapes = self.link_shapes(q);
-        shapes.iter().zip(ArmLink::ALL).find_map(|(s, link)| {
+        self.first_contact(&self.link_shapes(q), &ArmLink::ALL)
+    }
+
+    /// The first of `links` (their `shapes`, same order) within its clearance of the pod (the
+    /// cup's own, the others' common one), and the wall.
+    fn first_contact(&self, shapes: &[LinkShape], links: &[ArmLink]) -> Option<Contact> {
+        shapes.iter().zip(links).find_map(|(s, &link)| {
             let clearance = if link == ArmLink::Cup {
                 self.cup_clearance_m
             } else {
@@ -589,15 +594,10 @@ impl ReachPlanner {
         }
         self.last_joints = Some(*q);
         let hit = self.tool_path.hits[index].or_else(|| {
-            let shapes = self.link_shapes(q);
-            shapes[TOOL_LINKS..]
-                .iter()
-                .zip(&ArmLink::ALL[TOOL_LINKS..])
-                .find_map(|(s, &link)| {
-                    self.pod
-                        .first_hit(s, self.clearance_m)
-                        .map(|wall| Contact { link, wall })
-                })
+            self.first_contact(
+                &self.link_shapes(q)[TOOL_LINKS..],
+                &ArmLink::ALL[TOOL_LINKS..],
+            )
         });
         match hit {
             Some(c) => {
@@ -647,19 +647,7 @@ impl ReachPlanner {
 
     /// The first tool link (tool tip first) within its clearance of the pod, and the wall.
     fn tool_hit(&self, shapes: &[LinkShape; TOOL_LINKS]) -> Option<Contact> {
-        shapes
-            .iter()
-            .zip(&ArmLink::ALL[..TOOL_LINKS])
-            .find_map(|(s, &link)| {
-                let clearance = if link == ArmLink::Cup {
-                    self.cup_clearance_m
-                } else {
-                    self.clearance_m
-                };
-                self.pod
-                    .first_hit(s, clearance)
-                    .map(|wall| Contact { link, wall })
-            })
+        self.first_contact(shapes, &ArmLink::ALL[..TOOL_LINKS])
     }
 
     /// The tool chain at every sample of the Cartesian path of grasp point `p`, approach `v`
