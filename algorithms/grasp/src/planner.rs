@@ -522,31 +522,21 @@ impl ReachPlanner {
         let o: [Vector3<f64>; 6] = std::array::from_fn(|i| pos(&frames[i]));
         let flange = o[5];
         let z = axis(&frames[5]);
-        let tool = |from: f64, to: f64, radius: f64| LinkShape {
-            a: flange + z * from,
-            b: flange + z * to,
-            radius,
-            flat_ends: true,
-        };
         let capsule = |a: Vector3<f64>, b: Vector3<f64>, radius: f64| LinkShape {
             a,
             b,
             radius,
             flat_ends: false,
         };
-        let t = &self.tool;
         // Joint 2 and 3 axes are parallel (frame 1 z); the upper arm's tube runs 0.176 m and
         // the forearm's 0.04 m along them from the DH line (UR16e URDF link origins).
         let (z1, z3) = (axis(&frames[0]), axis(&frames[2]));
         let [r_upper, r_fore, r_w1, r_w2, r_w3] = self.link_radii;
+        let [cup, rod, body] = self.tool_chain(&flange, &z);
         [
-            tool(
-                t.cup_from_m,
-                t.cup_to_m - CUP_FACE_ALLOWANCE_M,
-                t.cup_radius_m,
-            ),
-            tool(t.rod_from_m, t.rod_to_m, t.rod_radius_m),
-            tool(t.body_from_m, t.body_to_m, t.body_radius_m),
+            cup,
+            rod,
+            body,
             capsule(o[4], flange, r_w3),
             capsule(o[3], o[4], r_w2),
             capsule(o[2] + z3 * 0.04, o[3], r_w1),
@@ -626,11 +616,16 @@ impl ReachPlanner {
     /// frame), [`ArmLink::ALL`] order: [`Self::link_shapes`]' first three, from the
     /// commanded pose instead of the joints.
     fn tool_shapes_at(&self, tcp_t: &Vector3<f64>, axis: &Vector3<f64>) -> [LinkShape; TOOL_LINKS] {
-        let flange = tcp_t - axis * self.flange_tcp.translation.vector.z;
+        self.tool_chain(&(tcp_t - axis * self.flange_tcp.translation.vector.z), axis)
+    }
+
+    /// The cup, the rod and the EPick body with the flange at `flange` and the tool axis `z`
+    /// (base frame), tool tip first.
+    fn tool_chain(&self, flange: &Vector3<f64>, z: &Vector3<f64>) -> [LinkShape; TOOL_LINKS] {
         let t = &self.tool;
         let tool = |from: f64, to: f64, radius: f64| LinkShape {
-            a: flange + axis * from,
-            b: flange + axis * to,
+            a: flange + z * from,
+            b: flange + z * to,
             radius,
             flat_ends: true,
         };
